@@ -89,11 +89,15 @@ def _read_image(path: Path, flags: int) -> np.ndarray:
 # Images
 # --------------------------------------------------------------------------------------------
 def write_rgb(path, rgb: np.ndarray, quality: int = 95) -> None:
-    """(H, W, 3) uint8 RGB -> JPEG."""
+    """(H, W, 3) uint8 RGB -> JPEG (or lossless PNG when the path ends in .png)."""
     path = Path(path)
-    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+    if path.suffix.lower() == ".png":
+        ok, buf = cv2.imencode(".png", bgr)
+    else:
+        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, quality])
     if not ok:
-        raise DatasetError(path, "JPEG encoding failed")
+        raise DatasetError(path, "image encoding failed")
     atomic_write_bytes(path, buf.tobytes())
 
 
