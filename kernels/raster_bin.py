@@ -4,7 +4,6 @@ As in gsplat: every visible Gaussian writes one 64-bit key per tile its pixel bo
 ``tile_id << 32 | float_bits(depth)`` (depth > 0, so its IEEE bits sort like the float), the keys
 are sorted, and each tile's list is the contiguous run of its keys: front to back by camera depth.
 """
-from __future__ import annotations
 
 import taichi as ti
 import torch

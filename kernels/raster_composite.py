@@ -23,7 +23,6 @@ Two schedules compute exactly the same pairs in the same per-pixel order:
 - ``"pixels"`` (CUDA): one thread per pixel walks its tile's whole list (gsplat without shared
   memory); the backward pass starts at the pixel's last contributor and adds per-pair atomics.
 """
-from __future__ import annotations
 
 from dataclasses import dataclass
 

@@ -14,7 +14,6 @@ Conventions (ARCHITECTURE "Image formation", gsplat "classic"):
 Culled Gaussians (behind the near plane, beyond the far plane, too transparent to ever reach 1/255,
 degenerate, or with no pixel centre inside their box) get radius 0 and tile count 0.
 """
-from __future__ import annotations
 
 import taichi as ti
 import torch
@@ -38,13 +37,13 @@ _i32_2 = ti.types.ndarray(dtype=ti.i32, ndim=2)
 
 
 @ti.func
-def span_sigma(opacity: ti.f32) -> ti.f32:
+def span_sigma(opacity):
     """Inflated sigma bound of the region where ``opacity * exp(-sigma)`` can reach 1/255."""
     return ti.log(opacity / ALPHA_MIN) * (1.0 + SPAN_REL) + SPAN_ABS
 
 
 @ti.func
-def _quat_to_rotmat(q: ti.math.vec4) -> ti.math.mat3:
+def _quat_to_rotmat(q):
     """Rotation of the unit quaternion ``q = (w, x, y, z)``."""
     w, x, y, z = q[0], q[1], q[2], q[3]
     return ti.math.mat3(
@@ -57,7 +56,7 @@ def _quat_to_rotmat(q: ti.math.vec4) -> ti.math.mat3:
 
 
 @ti.func
-def _quat_to_rotmat_vjp(q: ti.math.vec4, v_r: ti.math.mat3) -> ti.math.vec4:
+def _quat_to_rotmat_vjp(q, v_r):
     """d L / d q for ``R = _quat_to_rotmat(q)`` given ``v_r = dL/dR`` (q need not be unit here)."""
     w, x, y, z = q[0], q[1], q[2], q[3]
     g = v_r
@@ -100,7 +99,7 @@ def _jacobian_limits(fx, fy, cx, cy, width, height):
 
 
 @ti.func
-def _gaussian_covariance(quat: ti.math.vec4, scale: ti.math.vec3):
+def _gaussian_covariance(quat, scale):
     """World covariance ``R S S^T R^T`` (metres^2) with R from the normalised quaternion."""
     qn = quat / quat.norm()
     rot = _quat_to_rotmat(qn)

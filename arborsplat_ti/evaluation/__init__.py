@@ -1,1 +1,1 @@
-"""Evaluation: trajectory error, image quality, semantic IoU of labels, renders and point clouds."""
+"""Evaluation: trajectory error (trajectory.py); image and semantic metrics live beside it."""
