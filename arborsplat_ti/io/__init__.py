@@ -1,0 +1,1 @@
+"""Outputs others open: recordings for the rerun viewer and Foxglove (MCAP)."""
