@@ -9,19 +9,33 @@ Per pixel p (centre (j + 0.5, i + 0.5)) and Gaussian g of its tile's list, in de
     stop (excluding g) if T (1 - alpha) <= 1e-4            (gsplat's exclusive rule)
     w = alpha T;  out += w * feat_g;  T *= 1 - alpha
 
-``feat`` packs every composited channel of a Gaussian (colour, semantic logits, camera depth), so one
-pass renders them all; the output ``alpha`` is ``1 - T_final`` (= sum of w, exactly in real arithmetic).
+``feat`` is every composited channel of a Gaussian: colour (3), semantic logits (C, possibly 0) and
+camera depth (1), F = C + 4 values rendered in one pass. The output ``alpha`` is 1 - T_final (= sum
+of w in exact arithmetic) and the colour gets T_final * background (a constant). The last
+contributing list index of each pixel is kept for the backward.
 
-Two schedules compute exactly the same pairs in the same per-pixel order:
+Backward, also front to back (no division by 1 - alpha to undo T): with v the upstream gradient of
+the pixel's features, P = v . out and Q = sum over earlier pairs of w (v . feat),
 
-- ``"tiles"`` (CPU): one thread per tile walks the tile's list once, and for each Gaussian visits only
-  the pixel centres inside its opacity-aware ellipse (row spans solved from the conic), so pairs that
-  cannot reach alpha = 1/255 are never evaluated. Per-pixel state lives in the output buffers (one
-  tile is L1-resident); the tile stops when all its pixels are saturated. The backward pass walks the
-  list back to front from the tile's last contributor, accumulates each Gaussian's gradient over the
-  tile in registers and adds it with one set of atomics per (Gaussian, tile).
-- ``"pixels"`` (CUDA): one thread per pixel walks its tile's whole list (gsplat without shared
-  memory); the backward pass starts at the pixel's last contributor and adds per-pair atomics.
+    dL/dalpha_g = T (v . feat_g) - (P - Q - w_g v . feat_g) / (1 - alpha_g)
+                  + dL/dA T_final / (1 - alpha_g)
+
+(the middle term is the features behind g, whose transmittance alpha_g scales; the background
+enters as dL/dA -= background . dL/dcolour). Where alpha is clamped at alpha_max it depends on
+neither sigma nor opacity (gsplat's rule).
+
+Two schedules composite the same pairs in the same per-pixel order (same image; gradients equal up
+to the order of float sums):
+
+- ``"tiles"`` (CPU): one thread per tile walks the tile's list once and, for each Gaussian, visits
+  only the pixel centres inside its opacity-aware ellipse (row spans solved from the conic), so pairs
+  that cannot reach alpha = 1/255 are never evaluated. Per-pixel state lives in the output buffers
+  (a tile is cache-resident); a tile stops once all its pixels are saturated. The backward walks the
+  list up to the tile's last contributor, sums each Gaussian's gradient over the tile in registers
+  and adds it with one set of atomics per (Gaussian, tile).
+- ``"pixels"`` (CUDA): one thread per pixel, numbered tile by tile so that a warp shares a list,
+  walks its tile's whole list (gsplat without shared memory); the backward stops at the pixel's last
+  contributor and adds per-pair atomics.
 """
 
 from dataclasses import dataclass
@@ -34,13 +48,13 @@ from .raster_project import ALPHA_MIN, TILE, span_sigma
 T_MIN = 1e-4
 """Compositing stops before a pair that would bring the transmittance to or below this."""
 
+SCHEDULES = ("tiles", "pixels")
+
 _f32_1 = ti.types.ndarray(dtype=ti.f32, ndim=1)
 _f32_2 = ti.types.ndarray(dtype=ti.f32, ndim=2)
 _f32_3 = ti.types.ndarray(dtype=ti.f32, ndim=3)
 _i32_1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
 _i32_2 = ti.types.ndarray(dtype=ti.i32, ndim=2)
-
-SCHEDULES = ("tiles", "pixels")
 
 
 @dataclass
@@ -61,6 +75,54 @@ class CompositeStats:
         return int(self.tile_pairs_backward.sum())
 
 
+# --- feature vectors: colour (3) | logits (C) | depth (1), split over three arrays ---
+
+@ti.func
+def _gauss_features(colors: ti.template(), logits: ti.template(), depths: ti.template(), g,
+                    C: ti.template()):
+    fv = ti.Vector.zero(ti.f32, C + 4)
+    for f in ti.static(range(3)):
+        fv[f] = colors[g, f]
+    for c in ti.static(range(C)):
+        fv[3 + c] = logits[g, c]
+    fv[C + 3] = depths[g]
+    return fv
+
+
+@ti.func
+def _pixel_features(color: ti.template(), logits: ti.template(), depth: ti.template(), i, j,
+                    C: ti.template()):
+    fv = ti.Vector.zero(ti.f32, C + 4)
+    for f in ti.static(range(3)):
+        fv[f] = color[i, j, f]
+    for c in ti.static(range(C)):
+        fv[3 + c] = logits[i, j, c]
+    fv[C + 3] = depth[i, j]
+    return fv
+
+
+@ti.func
+def _store_pixel(color: ti.template(), logits: ti.template(), depth: ti.template(), i, j, fv,
+                 C: ti.template()):
+    for f in ti.static(range(3)):
+        color[i, j, f] = fv[f]
+    for c in ti.static(range(C)):
+        logits[i, j, c] = fv[3 + c]
+    depth[i, j] = fv[C + 3]
+
+
+@ti.func
+def _atomic_add_gauss(colors: ti.template(), logits: ti.template(), depths: ti.template(), g, fv,
+                      C: ti.template()):
+    for f in ti.static(range(3)):
+        colors[g, f] += fv[f]
+    for c in ti.static(range(C)):
+        logits[g, c] += fv[3 + c]
+    depths[g] += fv[C + 3]
+
+
+# --- per-pair math shared by both schedules ---
+
 @ti.func
 def _pair_alpha(mx, my, ca, cb, cc, o, px, py, alpha_max):
     """Gaussian falloff at pixel centre (px, py): returns (dx, dy, sigma, vis = exp(-sigma), alpha)."""
@@ -69,6 +131,26 @@ def _pair_alpha(mx, my, ca, cb, cc, o, px, py, alpha_max):
     sigma = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
     vis = ti.exp(-sigma)
     return dx, dy, sigma, vis, ti.min(alpha_max, o * vis)
+
+
+@ti.func
+def _pair_grad(t, q, p, v_a_tf, alpha, vis, o, alpha_max, d):
+    """Gradient of one contributing pair, front to back.
+
+    Args: t transmittance in front of the Gaussian; q = sum of w (v . feat) of the pairs in front;
+    p = v . out of the pixel; v_a_tf = dL/dA * T_final; d = v . feat of this Gaussian.
+    Returns (w, q including this pair, dL/dsigma, dL/dopacity).
+    """
+    w = alpha * t
+    q_incl = q + w * d
+    ra = 1.0 / (1.0 - alpha)
+    v_alpha = t * d - (p - q_incl) * ra + v_a_tf * ra
+    v_sigma = 0.0
+    v_o = 0.0
+    if o * vis <= alpha_max:
+        v_sigma = -o * vis * v_alpha
+        v_o = vis * v_alpha
+    return w, q_incl, v_sigma, v_o
 
 
 @ti.func
@@ -91,65 +173,77 @@ def _row_span(mx, my, ca, cb, cc, s_span, i, c_lo, c_hi):
 
 
 @ti.func
+def _finish_pixel(out_color: ti.template(), alpha: ti.template(), t_final: ti.template(),
+                  background: ti.template(), i, j, t):
+    """Store T_final and alpha = 1 - T_final, and add T_final * background to the colour."""
+    t_final[i, j] = t
+    alpha[i, j] = 1.0 - t
+    for f in ti.static(range(3)):
+        out_color[i, j, f] = out_color[i, j, f] + t * background[f]  # not `+=`: no atomic needed
+
+
+@ti.func
+def _pixel_backward_constants(out_color: ti.template(), out_logits: ti.template(),
+                              out_depth: ti.template(), t_final: ti.template(),
+                              background: ti.template(), v_color: ti.template(),
+                              v_logits: ti.template(), v_depth: ti.template(),
+                              v_alpha: ti.template(), i, j, C: ti.template()):
+    """Per-pixel constants of the backward: (v, P = v . composited features, dL/dA_total * T_final).
+
+    The colour output holds T_final * background, so it is removed from P and its dependence on
+    A (colour = ... + (1 - A) background) is folded into dL/dA.
+    """
+    v_f = _pixel_features(v_color, v_logits, v_depth, i, j, C)
+    t_fin = t_final[i, j]
+    v_bg = 0.0
+    for f in ti.static(range(3)):
+        v_bg += background[f] * v_f[f]
+    p = v_f.dot(_pixel_features(out_color, out_logits, out_depth, i, j, C)) - t_fin * v_bg
+    return v_f, p, (v_alpha[i, j] - v_bg) * t_fin
+
+
+@ti.func
+def _zero_gauss_grads(v_means2d: ti.template(), v_conics: ti.template(),
+                      v_opacities: ti.template(), v_colors: ti.template(),
+                      v_logits_g: ti.template(), v_depths: ti.template(), C: ti.template()):
+    for g in range(v_opacities.shape[0]):
+        for d in ti.static(range(2)):
+            v_means2d[g, d] = 0.0
+        for d in ti.static(range(3)):
+            v_conics[g, d] = 0.0
+            v_colors[g, d] = 0.0
+        for c in ti.static(range(C)):
+            v_logits_g[g, c] = 0.0
+        v_opacities[g] = 0.0
+        v_depths[g] = 0.0
+
+
+@ti.func
 def _tile_bounds(tile, tiles_x, height, width):
     i0 = (tile // tiles_x) * TILE
     j0 = (tile % tiles_x) * TILE
     return i0, ti.min(i0 + TILE, height), j0, ti.min(j0 + TILE, width)
 
 
-@ti.func
-def _load_features(feats: ti.template(), g, F: ti.template()):
-    return ti.Vector([feats[g, f] for f in ti.static(range(F))], ti.f32)
-
-
-@ti.func
-def _pair_backward(t_after, t_final, alpha, vis, o, alpha_max, fv, buf, v_f, v_a_out, ra):
-    """Gradients of one contributing pair, walking back to front.
-
-    Args: t_after = transmittance behind the Gaussian; buf = sum of w * feat of the Gaussians behind
-    it; v_f / v_a_out = upstream gradients of the pixel's features / alpha (= 1 - T_final).
-    Returns (T in front of the Gaussian, updated buf, dL/dfeat, dL/dsigma, dL/dopacity).
-    """
-    t = t_after * ra
-    w = alpha * t
-    # d out_f / d alpha = feat_f T - (sum behind w feat_f) / (1 - alpha); d(1 - T_final)/d alpha =
-    # T_final / (1 - alpha).
-    v_alpha = v_a_out * t_final * ra + (fv * t - buf * ra).dot(v_f)
-    v_sigma = 0.0
-    v_o = 0.0
-    # Where alpha is clamped at alpha_max it does not depend on sigma or o (gsplat's rule).
-    if o * vis <= alpha_max:
-        v_sigma = -o * vis * v_alpha
-        v_o = vis * v_alpha
-    return t, buf + w * fv, w * v_f, v_sigma, v_o
-
+# --- "tiles" schedule (CPU) ---
 
 @ti.kernel
 def _fwd_tiles(
-    means2d: _f32_2,
-    conics: _f32_2,
-    opacities: _f32_1,
-    feats: _f32_2,
-    rects: _i32_2,
-    gauss_ids: _i32_1,
-    tile_offsets: _i32_1,
-    tiles_x: ti.i32,
-    alpha_max: ti.f32,
-    render: _f32_3,
-    t_final: _f32_2,
-    last: _i32_2,
-    pairs: _i32_1,
-    F: ti.template(),
+    means2d: _f32_2, conics: _f32_2, opacities: _f32_1,
+    colors: _f32_2, logits: _f32_2, depths: _f32_1,
+    rects: _i32_2, gauss_ids: _i32_1, tile_offsets: _i32_1, tiles_x: ti.i32, alpha_max: ti.f32,
+    background: _f32_1,
+    out_color: _f32_3, out_logits: _f32_3, out_depth: _f32_2, alpha: _f32_2, t_final: _f32_2,
+    last: _i32_2, pairs: _i32_1, C: ti.template(),
 ):
-    height, width = render.shape[0], render.shape[1]
+    height, width = t_final.shape[0], t_final.shape[1]
     ti.loop_config(block_dim=1)  # tiles have very uneven cost: hand them out one at a time
     for tile in range(tile_offsets.shape[0] - 1):
         i0, i1, j0, j1 = _tile_bounds(tile, tiles_x, height, width)
         for i, j in ti.ndrange((i0, i1), (j0, j1)):
             t_final[i, j] = 1.0
             last[i, j] = -1
-            for f in ti.static(range(F)):
-                render[i, j, f] = 0.0
+            _store_pixel(out_color, out_logits, out_depth, i, j, ti.Vector.zero(ti.f32, C + 4), C)
         remaining = (i1 - i0) * (j1 - j0)
         n_eval = 0
         for k in range(tile_offsets[tile], tile_offsets[tile + 1]):
@@ -160,7 +254,7 @@ def _fwd_tiles(
             ca, cb, cc = conics[g, 0], conics[g, 1], conics[g, 2]
             o = opacities[g]
             s_span = span_sigma(o)
-            fv = _load_features(feats, g, F)
+            fv = _gauss_features(colors, logits, depths, g, C)
             c_lo, c_hi = ti.max(rects[g, 0], j0), ti.min(rects[g, 2], j1 - 1)
             for i in range(ti.max(rects[g, 1], i0), ti.min(rects[g, 3], i1 - 1) + 1):
                 lo, hi = _row_span(mx, my, ca, cb, cc, s_span, i, c_lo, c_hi)
@@ -168,70 +262,67 @@ def _fwd_tiles(
                     t = t_final[i, j]
                     if t > 0.0:  # a negative T marks a pixel that already stopped
                         n_eval += 1
-                        _, _, sigma, _, alpha = _pair_alpha(
+                        _, _, sigma, _, a = _pair_alpha(
                             mx, my, ca, cb, cc, o, j + 0.5, i + 0.5, alpha_max
                         )
-                        if sigma >= 0.0 and alpha >= ALPHA_MIN:
-                            next_t = t * (1.0 - alpha)
+                        if sigma >= 0.0 and a >= ALPHA_MIN:
+                            next_t = t * (1.0 - a)
                             if next_t <= T_MIN:
                                 t_final[i, j] = -t
                                 remaining -= 1
                             else:
-                                w = alpha * t
-                                for f in ti.static(range(F)):
-                                    render[i, j, f] += w * fv[f]
+                                # Plain read-add-write (`+=` on an ndarray would compile to an
+                                # atomic add, needless: this thread owns the tile's pixels).
+                                acc = _pixel_features(out_color, out_logits, out_depth, i, j, C)
+                                _store_pixel(out_color, out_logits, out_depth, i, j,
+                                             acc + (a * t) * fv, C)
                                 t_final[i, j] = next_t
                                 last[i, j] = k
         pairs[tile] = n_eval
         for i, j in ti.ndrange((i0, i1), (j0, j1)):
-            t_final[i, j] = ti.abs(t_final[i, j])
+            _finish_pixel(out_color, alpha, t_final, background, i, j, ti.abs(t_final[i, j]))
 
 
 @ti.kernel
 def _bwd_tiles(
-    means2d: _f32_2,
-    conics: _f32_2,
-    opacities: _f32_1,
-    feats: _f32_2,
-    rects: _i32_2,
-    gauss_ids: _i32_1,
-    tile_offsets: _i32_1,
-    tiles_x: ti.i32,
-    alpha_max: ti.f32,
-    t_final: _f32_2,
-    last: _i32_2,
-    v_render: _f32_3,
-    v_alpha: _f32_2,
-    t_cur: _f32_2,
-    buf: _f32_3,
-    v_means2d: _f32_2,
-    v_conics: _f32_2,
-    v_opacities: _f32_1,
-    v_feats: _f32_2,
-    pairs: _i32_1,
-    F: ti.template(),
+    means2d: _f32_2, conics: _f32_2, opacities: _f32_1,
+    colors: _f32_2, logits: _f32_2, depths: _f32_1,
+    rects: _i32_2, gauss_ids: _i32_1, tile_offsets: _i32_1, tiles_x: ti.i32, alpha_max: ti.f32,
+    background: _f32_1,
+    out_color: _f32_3, out_logits: _f32_3, out_depth: _f32_2, t_final: _f32_2, last: _i32_2,
+    v_color: _f32_3, v_logits: _f32_3, v_depth: _f32_2, v_alpha: _f32_2,
+    state: _f32_3,
+    v_means2d: _f32_2, v_conics: _f32_2, v_opacities: _f32_1,
+    v_colors: _f32_2, v_logits_g: _f32_2, v_depths: _f32_1,
+    pairs: _i32_1, C: ti.template(),
 ):
     height, width = t_final.shape[0], t_final.shape[1]
+    _zero_gauss_grads(v_means2d, v_conics, v_opacities, v_colors, v_logits_g, v_depths, C)
     ti.loop_config(block_dim=1)
     for tile in range(tile_offsets.shape[0] - 1):
         i0, i1, j0, j1 = _tile_bounds(tile, tiles_x, height, width)
         start = tile_offsets[tile]
         k_hi = start - 1
+        # Per-pixel state: T in front of the current pair, Q, P, dL/dA * T_final.
         for i, j in ti.ndrange((i0, i1), (j0, j1)):
-            t_cur[i, j] = t_final[i, j]
-            for f in ti.static(range(F)):
-                buf[i, j, f] = 0.0
+            _, p, v_a_tf = _pixel_backward_constants(
+                out_color, out_logits, out_depth, t_final, background, v_color, v_logits, v_depth,
+                v_alpha, i, j, C,
+            )
+            state[i, j, 0] = 1.0
+            state[i, j, 1] = 0.0
+            state[i, j, 2] = p
+            state[i, j, 3] = v_a_tf
             k_hi = ti.max(k_hi, last[i, j])
         n_eval = 0
-        for kk in range(k_hi - start + 1):
-            k = k_hi - kk
+        for k in range(start, k_hi + 1):
             g = gauss_ids[k]
             mx, my = means2d[g, 0], means2d[g, 1]
             ca, cb, cc = conics[g, 0], conics[g, 1], conics[g, 2]
             o = opacities[g]
             s_span = span_sigma(o)
-            fv = _load_features(feats, g, F)
-            acc_f = ti.Vector.zero(ti.f32, F)
+            fv = _gauss_features(colors, logits, depths, g, C)
+            acc_f = ti.Vector.zero(ti.f32, C + 4)
             acc_c = ti.math.vec3(0.0)
             acc_m = ti.math.vec2(0.0)
             acc_o = 0.0
@@ -247,16 +338,15 @@ def _bwd_tiles(
                         )
                         if sigma >= 0.0 and alpha >= ALPHA_MIN:
                             touched = 1
-                            b = ti.Vector([buf[i, j, f] for f in ti.static(range(F))], ti.f32)
-                            v_f = ti.Vector([v_render[i, j, f] for f in ti.static(range(F))], ti.f32)
-                            t, b, d_f, v_sigma, v_o = _pair_backward(
-                                t_cur[i, j], t_final[i, j], alpha, vis, o, alpha_max, fv, b, v_f,
-                                v_alpha[i, j], 1.0 / (1.0 - alpha),
+                            v_f = _pixel_features(v_color, v_logits, v_depth, i, j, C)
+                            t = state[i, j, 0]
+                            w, q, v_sigma, v_o = _pair_grad(
+                                t, state[i, j, 1], state[i, j, 2], state[i, j, 3], alpha, vis, o,
+                                alpha_max, fv.dot(v_f),
                             )
-                            t_cur[i, j] = t
-                            for f in ti.static(range(F)):
-                                buf[i, j, f] = b[f]
-                            acc_f += d_f
+                            state[i, j, 0] = t * (1.0 - alpha)
+                            state[i, j, 1] = q
+                            acc_f += w * v_f
                             acc_o += v_o
                             acc_c += v_sigma * ti.math.vec3(0.5 * dx * dx, dx * dy, 0.5 * dy * dy)
                             acc_m += v_sigma * ti.math.vec2(ca * dx + cb * dy, cb * dx + cc * dy)
@@ -266,103 +356,94 @@ def _bwd_tiles(
                 for d in ti.static(range(3)):
                     v_conics[g, d] += acc_c[d]
                 v_opacities[g] += acc_o
-                for f in ti.static(range(F)):
-                    v_feats[g, f] += acc_f[f]
+                _atomic_add_gauss(v_colors, v_logits_g, v_depths, g, acc_f, C)
         pairs[tile] = n_eval
 
 
+# --- "pixels" schedule (CUDA) ---
+
 @ti.kernel
 def _fwd_pixels(
-    means2d: _f32_2,
-    conics: _f32_2,
-    opacities: _f32_1,
-    feats: _f32_2,
-    gauss_ids: _i32_1,
-    tile_offsets: _i32_1,
-    tiles_x: ti.i32,
-    alpha_max: ti.f32,
-    render: _f32_3,
-    t_final: _f32_2,
-    last: _i32_2,
-    pairs: _i32_1,
-    F: ti.template(),
+    means2d: _f32_2, conics: _f32_2, opacities: _f32_1,
+    colors: _f32_2, logits: _f32_2, depths: _f32_1,
+    gauss_ids: _i32_1, tile_offsets: _i32_1, tiles_x: ti.i32, alpha_max: ti.f32,
+    background: _f32_1,
+    out_color: _f32_3, out_logits: _f32_3, out_depth: _f32_2, alpha: _f32_2, t_final: _f32_2,
+    last: _i32_2, pairs: _i32_1, C: ti.template(),
 ):
-    for i, j in ti.ndrange(render.shape[0], render.shape[1]):
-        tile = (i // TILE) * tiles_x + j // TILE
+    height, width = t_final.shape[0], t_final.shape[1]
+    for tile, local in ti.ndrange(tile_offsets.shape[0] - 1, TILE * TILE):
+        i = (tile // tiles_x) * TILE + local // TILE
+        j = (tile % tiles_x) * TILE + local % TILE
+        if i >= height or j >= width:
+            continue
         t = 1.0
-        acc = ti.Vector.zero(ti.f32, F)
+        acc = ti.Vector.zero(ti.f32, C + 4)
         cur = -1
         n_eval = 0
         for k in range(tile_offsets[tile], tile_offsets[tile + 1]):
             g = gauss_ids[k]
             n_eval += 1
-            _, _, sigma, _, alpha = _pair_alpha(
+            _, _, sigma, _, a = _pair_alpha(
                 means2d[g, 0], means2d[g, 1], conics[g, 0], conics[g, 1], conics[g, 2],
                 opacities[g], j + 0.5, i + 0.5, alpha_max,
             )
-            if sigma < 0.0 or alpha < ALPHA_MIN:
+            if sigma < 0.0 or a < ALPHA_MIN:
                 continue
-            next_t = t * (1.0 - alpha)
+            next_t = t * (1.0 - a)
             if next_t <= T_MIN:
                 break
-            acc += alpha * t * _load_features(feats, g, F)
+            acc += a * t * _gauss_features(colors, logits, depths, g, C)
             t = next_t
             cur = k
-        for f in ti.static(range(F)):
-            render[i, j, f] = acc[f]
-        t_final[i, j] = t
+        _store_pixel(out_color, out_logits, out_depth, i, j, acc, C)
+        _finish_pixel(out_color, alpha, t_final, background, i, j, t)
         last[i, j] = cur
         pairs[tile] += n_eval
 
 
 @ti.kernel
 def _bwd_pixels(
-    means2d: _f32_2,
-    conics: _f32_2,
-    opacities: _f32_1,
-    feats: _f32_2,
-    gauss_ids: _i32_1,
-    tile_offsets: _i32_1,
-    tiles_x: ti.i32,
-    alpha_max: ti.f32,
-    t_final: _f32_2,
-    last: _i32_2,
-    v_render: _f32_3,
-    v_alpha: _f32_2,
-    v_means2d: _f32_2,
-    v_conics: _f32_2,
-    v_opacities: _f32_1,
-    v_feats: _f32_2,
-    pairs: _i32_1,
-    F: ti.template(),
+    means2d: _f32_2, conics: _f32_2, opacities: _f32_1,
+    colors: _f32_2, logits: _f32_2, depths: _f32_1,
+    gauss_ids: _i32_1, tile_offsets: _i32_1, tiles_x: ti.i32, alpha_max: ti.f32,
+    background: _f32_1,
+    out_color: _f32_3, out_logits: _f32_3, out_depth: _f32_2, t_final: _f32_2, last: _i32_2,
+    v_color: _f32_3, v_logits: _f32_3, v_depth: _f32_2, v_alpha: _f32_2,
+    v_means2d: _f32_2, v_conics: _f32_2, v_opacities: _f32_1,
+    v_colors: _f32_2, v_logits_g: _f32_2, v_depths: _f32_1,
+    pairs: _i32_1, C: ti.template(),
 ):
-    for i, j in ti.ndrange(t_final.shape[0], t_final.shape[1]):
-        tile = (i // TILE) * tiles_x + j // TILE
-        start = tile_offsets[tile]
-        t_fin = t_final[i, j]
-        t = t_fin
-        b = ti.Vector.zero(ti.f32, F)
-        v_f = ti.Vector([v_render[i, j, f] for f in ti.static(range(F))], ti.f32)
-        v_a = v_alpha[i, j]
-        k_last = last[i, j]
+    height, width = t_final.shape[0], t_final.shape[1]
+    _zero_gauss_grads(v_means2d, v_conics, v_opacities, v_colors, v_logits_g, v_depths, C)
+    for tile, local in ti.ndrange(tile_offsets.shape[0] - 1, TILE * TILE):
+        i = (tile // tiles_x) * TILE + local // TILE
+        j = (tile % tiles_x) * TILE + local % TILE
+        if i >= height or j >= width:
+            continue
+        v_f, p, v_a_tf = _pixel_backward_constants(
+            out_color, out_logits, out_depth, t_final, background, v_color, v_logits, v_depth,
+            v_alpha, i, j, C,
+        )
+        t = 1.0
+        q = 0.0
         n_eval = 0
-        for kk in range(k_last - start + 1):
-            k = k_last - kk
+        for k in range(tile_offsets[tile], last[i, j] + 1):
             g = gauss_ids[k]
             n_eval += 1
             ca, cb, cc = conics[g, 0], conics[g, 1], conics[g, 2]
             o = opacities[g]
-            dx, dy, sigma, vis, alpha = _pair_alpha(
+            dx, dy, sigma, vis, a = _pair_alpha(
                 means2d[g, 0], means2d[g, 1], ca, cb, cc, o, j + 0.5, i + 0.5, alpha_max
             )
-            if sigma < 0.0 or alpha < ALPHA_MIN:
+            if sigma < 0.0 or a < ALPHA_MIN:
                 continue
-            t, b, d_f, v_sigma, v_o = _pair_backward(
-                t, t_fin, alpha, vis, o, alpha_max, _load_features(feats, g, F), b, v_f, v_a,
-                1.0 / (1.0 - alpha),
-            )
-            for f in ti.static(range(F)):
-                v_feats[g, f] += d_f[f]
+            fv = _gauss_features(colors, logits, depths, g, C)
+            w, q_incl, v_sigma, v_o = _pair_grad(t, q, p, v_a_tf, a, vis, o, alpha_max,
+                                                 fv.dot(v_f))
+            q = q_incl
+            t *= 1.0 - a
+            _atomic_add_gauss(v_colors, v_logits_g, v_depths, g, w * v_f, C)
             v_opacities[g] += v_o
             v_conics[g, 0] += v_sigma * 0.5 * dx * dx
             v_conics[g, 1] += v_sigma * dx * dy
@@ -377,69 +458,62 @@ class Composite(torch.autograd.Function):
 
     @staticmethod
     def forward(
-        ctx, means2d, conics, opacities, feats, rects, gauss_ids, tile_offsets, tiles_x, width,
-        height, alpha_max, schedule, stats, means2d_grad,
+        ctx, means2d, conics, opacities, colors, logits, depths, rects, gauss_ids, tile_offsets,
+        tiles_x, width, height, alpha_max, background, schedule, stats, means2d_grad,
     ):
+        # Taichi allocates a .grad for every tensor argument that requires grad: pass detached views.
+        gauss = tuple(t.detach() for t in (means2d, conics, opacities, colors, logits, depths))
         dev = means2d.device
-        n_feat = feats.shape[1]
-        render = torch.zeros((height, width, n_feat), dtype=torch.float32, device=dev)
-        t_final = torch.ones((height, width), dtype=torch.float32, device=dev)
-        last = torch.full((height, width), -1, dtype=torch.int32, device=dev)
-        if gauss_ids.numel() > 0:
-            if schedule == "tiles":
-                _fwd_tiles(
-                    means2d, conics, opacities, feats, rects, gauss_ids, tile_offsets, tiles_x,
-                    alpha_max, render, t_final, last, stats.tile_pairs_forward, n_feat,
-                )
-            else:
-                _fwd_pixels(
-                    means2d, conics, opacities, feats, gauss_ids, tile_offsets, tiles_x,
-                    alpha_max, render, t_final, last, stats.tile_pairs_forward, n_feat,
-                )
-        ctx.save_for_backward(
-            means2d, conics, opacities, feats, rects, gauss_ids, tile_offsets, t_final, last
-        )
+        n_cls = logits.shape[1]
+        # Every output pixel is written by the kernels: no torch fills on the hot path.
+        out_color = torch.empty((height, width, 3), dtype=torch.float32, device=dev)
+        out_logits = torch.empty((height, width, n_cls), dtype=torch.float32, device=dev)
+        out_depth = torch.empty((height, width), dtype=torch.float32, device=dev)
+        alpha = torch.empty((height, width), dtype=torch.float32, device=dev)
+        t_final = torch.empty((height, width), dtype=torch.float32, device=dev)
+        last = torch.empty((height, width), dtype=torch.int32, device=dev)
+        if schedule == "tiles":
+            _fwd_tiles(*gauss, rects, gauss_ids, tile_offsets, tiles_x, alpha_max, background,
+                       out_color, out_logits, out_depth, alpha, t_final, last,
+                       stats.tile_pairs_forward, n_cls)
+        else:
+            _fwd_pixels(*gauss, gauss_ids, tile_offsets, tiles_x, alpha_max, background,
+                        out_color, out_logits, out_depth, alpha, t_final, last,
+                        stats.tile_pairs_forward, n_cls)
+        ctx.save_for_backward(*gauss, rects, gauss_ids, tile_offsets, background, out_color,
+                              out_logits, out_depth, t_final, last)
         ctx.config = (tiles_x, alpha_max, schedule, stats, means2d_grad)
-        ctx.mark_non_differentiable(t_final)
-        return render, 1.0 - t_final
+        return out_color, out_logits, out_depth, alpha
 
     @staticmethod
-    def backward(ctx, v_render, v_alpha):
-        means2d, conics, opacities, feats, rects, gauss_ids, tile_offsets, t_final, last = (
-            ctx.saved_tensors
-        )
+    def backward(ctx, v_color, v_logits, v_depth, v_alpha):
+        saved = ctx.saved_tensors
+        gauss, (rects, gauss_ids, tile_offsets, background) = saved[:6], saved[6:10]
+        outputs = tuple(t.detach() for t in saved[10:])  # the forward's outputs require grad
         tiles_x, alpha_max, schedule, stats, means2d_grad = ctx.config
-        n_feat = feats.shape[1]
-        v_means2d = torch.zeros_like(means2d)
-        v_conics = torch.zeros_like(conics)
-        v_opacities = torch.zeros_like(opacities)
-        v_feats = torch.zeros_like(feats)
-        if gauss_ids.numel() > 0:
-            v_render = v_render.contiguous()
-            v_alpha = v_alpha.contiguous()
+        n_cls = gauss[4].shape[1]
+        grads = tuple(torch.empty_like(t) for t in gauss)  # zeroed by the kernels
+        upstream = tuple(t.contiguous() for t in (v_color, v_logits, v_depth, v_alpha))
+        if schedule == "tiles":
+            h, w = v_alpha.shape
+            state = torch.empty((h, w, 4), dtype=torch.float32, device=v_alpha.device)
+            _bwd_tiles(*gauss, rects, gauss_ids, tile_offsets, tiles_x, alpha_max, background,
+                       *outputs, *upstream, state, *grads, stats.tile_pairs_backward, n_cls)
+        else:
             stats.tile_pairs_backward.zero_()
-            if schedule == "tiles":
-                _bwd_tiles(
-                    means2d, conics, opacities, feats, rects, gauss_ids, tile_offsets, tiles_x,
-                    alpha_max, t_final, last, v_render, v_alpha,
-                    torch.empty_like(t_final), torch.empty_like(v_render),
-                    v_means2d, v_conics, v_opacities, v_feats, stats.tile_pairs_backward, n_feat,
-                )
-            else:
-                _bwd_pixels(
-                    means2d, conics, opacities, feats, gauss_ids, tile_offsets, tiles_x,
-                    alpha_max, t_final, last, v_render, v_alpha,
-                    v_means2d, v_conics, v_opacities, v_feats, stats.tile_pairs_backward, n_feat,
-                )
-        means2d_grad.add_(v_means2d)
-        return (v_means2d, v_conics, v_opacities, v_feats) + (None,) * 10
+            _bwd_pixels(*gauss, gauss_ids, tile_offsets, tiles_x, alpha_max, background,
+                        *outputs, *upstream, *grads, stats.tile_pairs_backward, n_cls)
+        means2d_grad.add_(grads[0])
+        return grads + (None,) * 11
 
 
 def composite(
     means2d: torch.Tensor,
     conics: torch.Tensor,
     opacities: torch.Tensor,
-    feats: torch.Tensor,
+    colors: torch.Tensor,
+    logits: torch.Tensor,
+    depths: torch.Tensor,
     rects: torch.Tensor,
     gauss_ids: torch.Tensor,
     tile_offsets: torch.Tensor,
@@ -447,21 +521,24 @@ def composite(
     width: int,
     height: int,
     alpha_max: float,
+    background: torch.Tensor,
     schedule: str,
     stats: CompositeStats,
     means2d_grad: torch.Tensor,
-) -> tuple[torch.Tensor, torch.Tensor]:
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Composite the binned Gaussians front to back.
 
-    Args: means2d (N,2) px, conics (N,3), opacities (N,), feats (N,F) channels to composite; rects
-    (N,4) int32 pixel boxes; gauss_ids (M,) int32 and tile_offsets (n_tiles+1,) int32 from the
-    binning; schedule "tiles" or "pixels"; stats receives the pair counters; means2d_grad (N,2) gets
-    dL/dmeans2d added during backward (it is not a graph input).
+    Args: means2d (N,2) px, conics (N,3), opacities (N,), colors (N,3), logits (N,C) (C may be 0),
+    depths (N,) camera z; rects (N,4) int32 pixel boxes; gauss_ids (M,) int32 and tile_offsets
+    (n_tiles+1,) int32 from the binning; background (3,) constant colour; schedule "tiles" or
+    "pixels"; stats receives the pair counters; means2d_grad (N,2) gets dL/dmeans2d added by every
+    backward (not a graph input). All float32, contiguous.
 
-    Returns ``(render (H,W,F), alpha (H,W) = 1 - T_final)``, differentiable w.r.t. means2d, conics,
-    opacities and feats.
+    Returns ``(color (H,W,3) including T_final * background, logits (H,W,C), depth (H,W),
+    alpha (H,W) = 1 - T_final)``, differentiable w.r.t. means2d, conics, opacities, colors, logits
+    and depths.
     """
     return Composite.apply(
-        means2d, conics, opacities, feats, rects, gauss_ids, tile_offsets, tiles_x, width, height,
-        alpha_max, schedule, stats, means2d_grad,
+        means2d, conics, opacities, colors, logits, depths, rects, gauss_ids, tile_offsets,
+        tiles_x, width, height, alpha_max, background, schedule, stats, means2d_grad,
     )

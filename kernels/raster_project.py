@@ -12,7 +12,8 @@ Conventions (ARCHITECTURE "Image formation", gsplat "classic"):
   ``SPAN_REL``) decides visibility and the tiles a Gaussian is binned into.
 
 Culled Gaussians (behind the near plane, beyond the far plane, too transparent to ever reach 1/255,
-degenerate, or with no pixel centre inside their box) get radius 0 and tile count 0.
+degenerate or absurdly large in 2D, or with no pixel centre inside their box) get radius 0 and tile
+count 0.
 """
 
 import taichi as ti
@@ -29,6 +30,10 @@ SPAN_ABS = 1e-2
 """Inflation of the opacity-aware ellipse ``sigma <= ln(255 o)`` used for boxes and row spans, so
 that float32 rounding in the box/span arithmetic never excludes a pixel whose own alpha test (done
 exactly as in a brute-force render) would pass. Costs ~1 % more evaluated pairs."""
+
+MAX_VAR2D = 1e12
+"""Gaussians whose 2D variance exceeds this (pixels^2, a standard deviation of 1e6 px) are culled:
+it keeps the float32 conic and extents finite when absurd scales overflow."""
 
 _f32_1 = ti.types.ndarray(dtype=ti.f32, ndim=1)
 _f32_2 = ti.types.ndarray(dtype=ti.f32, ndim=2)
@@ -99,12 +104,9 @@ def _jacobian_limits(fx, fy, cx, cy, width, height):
 
 
 @ti.func
-def _gaussian_covariance(quat, scale):
-    """World covariance ``R S S^T R^T`` (metres^2) with R from the normalised quaternion."""
-    qn = quat / quat.norm()
-    rot = _quat_to_rotmat(qn)
-    m = rot @ ti.math.mat3([[scale[0], 0.0, 0.0], [0.0, scale[1], 0.0], [0.0, 0.0, scale[2]]])
-    return qn, rot, m, m @ m.transpose()
+def _scaled_rotation(rot, scale):
+    """M = R diag(s): the world covariance is M M^T (metres^2)."""
+    return rot @ ti.math.mat3([[scale[0], 0.0, 0.0], [0.0, scale[1], 0.0], [0.0, 0.0, scale[2]]])
 
 
 @ti.kernel
@@ -146,8 +148,8 @@ def _project_fwd_kernel(
         if z >= near and z <= far and o > ALPHA_MIN:
             quat = ti.math.vec4(quats[g, 0], quats[g, 1], quats[g, 2], quats[g, 3])
             scale = ti.math.vec3(scales[g, 0], scales[g, 1], scales[g, 2])
-            _, _, _, cov3d = _gaussian_covariance(quat, scale)
-            cov_c = r_cw @ cov3d @ r_cw.transpose()
+            m = _scaled_rotation(_quat_to_rotmat(quat / quat.norm()), scale)
+            cov_c = r_cw @ (m @ m.transpose()) @ r_cw.transpose()
             rz = 1.0 / z
             tx = z * ti.math.clamp(mean_c[0] * rz, -lim_x_neg, lim_x_pos)
             ty = z * ti.math.clamp(mean_c[1] * rz, -lim_y_neg, lim_y_pos)
@@ -159,7 +161,7 @@ def _project_fwd_kernel(
             c01 = cov2d[0, 1]
             c11 = cov2d[1, 1] + eps2d
             det = c00 * c11 - c01 * c01
-            if det > 0.0:
+            if det > 0.0 and c00 < MAX_VAR2D and c11 < MAX_VAR2D:
                 mx = fx * mean_c[0] * rz + cx
                 my = fy * mean_c[1] * rz + cy
                 s_span = span_sigma(o)
@@ -220,9 +222,11 @@ def _project_bwd_kernel(
             # --- recompute the forward intermediates ---
             quat = ti.math.vec4(quats[g, 0], quats[g, 1], quats[g, 2], quats[g, 3])
             scale = ti.math.vec3(scales[g, 0], scales[g, 1], scales[g, 2])
-            qn, rot, m, cov3d = _gaussian_covariance(quat, scale)
+            qn = quat / quat.norm()
+            rot = _quat_to_rotmat(qn)
+            m = _scaled_rotation(rot, scale)
             mean_c = r_cw @ ti.math.vec3(means[g, 0], means[g, 1], means[g, 2]) + t_cw
-            cov_c = r_cw @ cov3d @ r_cw.transpose()
+            cov_c = r_cw @ (m @ m.transpose()) @ r_cw.transpose()
             x, y, z = mean_c[0], mean_c[1], mean_c[2]
             rz = 1.0 / z
             rz2 = rz * rz
@@ -293,6 +297,8 @@ class ProjectGaussians(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, means, quats, scales, opacities, viewmat, K, width, height, near, far, eps2d):
+        # Taichi allocates a .grad for every tensor argument that requires grad: pass detached views.
+        means, quats, scales, opacities = (t.detach() for t in (means, quats, scales, opacities))
         n = means.shape[0]
         dev = means.device
         means2d = torch.empty((n, 2), dtype=torch.float32, device=dev)

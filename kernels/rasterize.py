@@ -7,8 +7,8 @@ see ``raster_project`` and ``raster_composite`` for the exact rules, which
 ``tests/torch_reference.py`` re-implements by brute force in float64.
 
 Gradients (hand-written kernels, wired through ``torch.autograd``) reach means, quats, scales,
-opacities, colors and logits from every output, including alpha and depth; ``background`` gets its
-gradient from plain torch autograd. ``viewmat`` and ``K`` are constants.
+opacities, colors and logits from every output, including alpha and depth. ``viewmat``, ``K`` and
+``background`` are constants.
 """
 from __future__ import annotations
 
@@ -41,6 +41,9 @@ class RasterOutput:
             render *adds* dL/d(projected mean) in pixels (x, y) to it, like ``.grad``. Densification
             accumulates its norm. Zero for invisible Gaussians.
         stats: work counters (intersections, evaluated Gaussian-pixel pairs) for benchmarks.
+
+    color, logits and depth are saved for the backward pass: modify copies, not these tensors in
+    place.
     """
 
     color: torch.Tensor
@@ -87,8 +90,10 @@ def rasterize(
         alpha_max: clamp of a single Gaussian's alpha.
         eps2d: added to the 2D covariance diagonal (pixels^2).
         background: (3,) colour behind the splats, added as T_final * background; None = black.
-        schedule: "auto" (tile-serial on CPU, pixel-parallel on CUDA), "tiles" or "pixels": the
-            compositing loop order; every schedule gives the same image and gradients.
+        schedule: compositing loop order: "auto" ("tiles" on CPU, "pixels" on CUDA), "tiles"
+            (a thread per tile, each Gaussian visits only its ellipse) or "pixels" (a thread per
+            pixel). Both evaluate each pixel's pairs in the same order: same image, same gradients
+            up to float summation order.
 
     Tensors must share one device; Gaussian tensors are float32. Raises ValueError on wrong shapes,
     dtypes, devices, non-finite values or invalid camera parameters.
@@ -110,31 +115,29 @@ def rasterize(
         viewmat32, k32, width, height, near, far, eps2d,
     )
     # 2. Tile intersection, sorted by (tile, depth); 3. per-tile offsets into the sorted list.
-    tile_ids, gauss_ids = isect_tiles(rects, depths, tile_counts, tiles_x)
+    tile_ids, gauss_ids = isect_tiles(rects, depths.detach(), tile_counts, tiles_x)
     tile_offsets = isect_offsets(tile_ids, n_tiles)
 
-    # 4. Compositing of colour, logits and depth in one pass.
-    n_cls = 0 if logits is None else logits.shape[1]
-    channels = [colors] + ([] if logits is None else [logits]) + [depths[:, None]]
-    feats = torch.cat(channels, dim=1).contiguous()
+    # 4. Compositing of colour, logits and depth in one pass (logits (N, 0) when absent).
+    logits_in = colors.new_zeros((n, 0)) if logits is None else logits.contiguous()
     stats = CompositeStats(
         n_intersections=int(gauss_ids.numel()),
         tile_pairs_forward=torch.zeros(n_tiles, dtype=torch.int32, device=means.device),
         tile_pairs_backward=torch.zeros(n_tiles, dtype=torch.int32, device=means.device),
     )
     means2d_grad = torch.zeros((n, 2), dtype=torch.float32, device=means.device)
-    render, alpha = composite(
-        means2d, conics, opacities.contiguous(), feats, rects, gauss_ids, tile_offsets, tiles_x,
-        width, height, alpha_max, schedule, stats, means2d_grad,
+    bg = (torch.zeros(3, dtype=torch.float32, device=means.device) if background is None
+          else background.to(torch.float32).contiguous())
+    color, logits_img, depth, alpha = composite(
+        means2d, conics, opacities.contiguous(), colors.contiguous(), logits_in, depths, rects,
+        gauss_ids, tile_offsets, tiles_x, width, height, alpha_max, bg, schedule, stats,
+        means2d_grad,
     )
-    color = render[..., :3]
-    if background is not None:
-        color = color + (1.0 - alpha)[..., None] * background.to(torch.float32)
     return RasterOutput(
         color=color,
-        logits=None if logits is None else render[..., 3:3 + n_cls],
+        logits=None if logits is None else logits_img,
         alpha=alpha,
-        depth=render[..., 3 + n_cls],
+        depth=depth,
         visible=radii > 0,
         radii=radii,
         means2d_grad=means2d_grad,
@@ -171,20 +174,25 @@ def _check_inputs(means, quats, scales, opacities, colors, logits, viewmat, K, w
             raise ValueError(f"{name} must be {' or '.join(map(str, allowed))}, got {t.dtype}")
         if t.device != means.device:
             raise ValueError(f"{name} is on {t.device} but means is on {means.device}")
-    for name in ("viewmat", "K"):
-        if named[name].requires_grad:
-            raise ValueError(f"{name} requires grad, but rasterize treats the camera as constant")
-    # One host sync for all value checks (each flag is a 0-d tensor).
-    flags = [torch.isfinite(t).all() for t in named.values()]
-    flags.append(((opacities >= 0) & (opacities <= 1)).all())
-    flags.append((K[0, 0] > 0) & (K[1, 1] > 0))
-    ok = torch.stack(flags).tolist()
-    for name, good in zip(named, ok):
-        if not good:
-            raise ValueError(f"{name} contains NaN or inf")
-    if not ok[-2]:
+    for name in ("viewmat", "K", "background"):
+        if name in named and named[name].requires_grad:
+            raise ValueError(f"{name} requires grad, but rasterize treats it as a constant")
+    # One host sync for all value checks. A NaN or inf makes a tensor's sum non-finite (one cheap
+    # pass); only then is the element-wise test run, so a sum that merely overflows is no error.
+    sums = torch.stack([t.sum().double() for t in named.values()])
+    flags = torch.stack([torch.isfinite(sums).all(),
+                         ((opacities >= 0) & (opacities <= 1)).all(),
+                         (quats.square().sum(dim=1) > 0).all(),
+                         (K[0, 0] > 0) & (K[1, 1] > 0)]).tolist()
+    if not flags[0]:
+        for name, t in named.items():
+            if not bool(torch.isfinite(t).all()):
+                raise ValueError(f"{name} contains NaN or inf")
+    if not flags[1]:
         raise ValueError("opacities must be activated values in [0, 1]")
-    if not ok[-1]:
+    if not flags[2]:
+        raise ValueError("quats must not contain a zero quaternion (it has no rotation)")
+    if not flags[3]:
         raise ValueError("K must have positive focal lengths fx = K[0, 0] and fy = K[1, 1]")
     for name, v in (("width", width), ("height", height)):
         if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
