@@ -1,0 +1,178 @@
+"""The run report: `report.md` with the metric tables and three pictures (paper Fig. 3 style).
+
+- `trajectories.png`: top-down trajectories (estimate aligned to the ground truth, SE(3)) over the
+  semantic cloud, the highest voxel per 0.1 m cell drawn, as in the paper's Fig. 3;
+- `views.png`: a grid of sample views: image, render, target labels, rendered semantics;
+- `iou.png`: per-class IoU bars, training views and held-out frames.
+Pictures are written next to the report and linked from it; every file is written atomically.
+"""
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # headless: files only
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from ..classes import CLASS_COLORS, CLASS_NAMES, colorize  # noqa: E402
+from ..data.formats import atomic_write_bytes, atomic_write_text  # noqa: E402
+from .trajectory import absolute_trajectory_error  # noqa: E402
+
+
+@dataclass
+class SampleView:
+    """One row of the view grid: (H, W, 3) uint8 images and (h, w) uint8 label maps."""
+
+    title: str
+    image: np.ndarray
+    render: np.ndarray
+    labels: np.ndarray | None
+    rendered_labels: np.ndarray | None
+
+
+def _save_figure(fig, path: Path) -> None:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def highest_per_cell(xyz: np.ndarray, labels: np.ndarray, cell_m: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """Keep the highest point of each horizontal cell (a top-down view shows what a drone would)."""
+    if len(xyz) == 0:
+        return xyz, labels
+    keys = np.floor(xyz[:, :2] / cell_m).astype(np.int64)
+    order = np.lexsort((-xyz[:, 2], keys[:, 1], keys[:, 0]))
+    k = keys[order]
+    first = np.ones(len(k), bool)
+    first[1:] = (k[1:] != k[:-1]).any(axis=1)
+    sel = order[first]
+    return xyz[sel], labels[sel]
+
+
+def plot_trajectories(path: Path, trajectories: dict[str, tuple[np.ndarray, np.ndarray]],
+                      cloud_xyz: np.ndarray | None = None, cloud_labels: np.ndarray | None = None) -> None:
+    """`trajectories`: name -> ((K,4,4) estimate, (K,4,4) ground truth at the same stamps)."""
+    fig, ax = plt.subplots(figsize=(8, 7))
+    if cloud_xyz is not None and len(cloud_xyz):
+        xyz, lab = highest_per_cell(cloud_xyz, cloud_labels)
+        ax.scatter(xyz[:, 0], xyz[:, 1], s=2.0, c=CLASS_COLORS[np.minimum(lab, 5)] / 255.0, linewidths=0)
+    styles = {"train": ("tab:blue", "navy"), "val": ("tab:orange", "saddlebrown")}
+    for name, (est, gt) in trajectories.items():
+        if len(est) == 0:
+            continue
+        c_est, c_gt = styles.get(name, ("tab:purple", "black"))
+        ate = absolute_trajectory_error(est, gt)
+        aligned = est[:, :3, 3] @ ate.T_gt_est[:3, :3].T + ate.T_gt_est[:3, 3]
+        ax.plot(gt[:, 0, 3], gt[:, 1, 3], "--", color=c_gt, lw=1.2, label=f"{name} ground truth")
+        ax.plot(aligned[:, 0], aligned[:, 1], "-", color=c_est, lw=1.8, label=f"{name} estimate (ATE {ate.rmse:.3f} m)")
+        ax.plot(*aligned[0, :2], "s", color=c_est, ms=7)
+        ax.plot(*aligned[-1, :2], "o", color=c_est, ms=6)
+    handles = [plt.Line2D([], [], ls="", marker="o", color=CLASS_COLORS[c] / 255.0, label=CLASS_NAMES[c])
+               for c in range(1, len(CLASS_NAMES))]
+    leg = ax.legend(loc="upper left", fontsize=8)
+    ax.add_artist(leg)
+    ax.legend(handles=handles, loc="lower right", fontsize=7, title="semantic cloud")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title("Trajectories over the semantic cloud (top-down; squares: start, dots: end)")
+    _save_figure(fig, path)
+
+
+def plot_views(path: Path, views: list[SampleView]) -> None:
+    cols = ("image", "render", "target labels", "rendered semantics")
+    fig, axes = plt.subplots(len(views), 4, figsize=(13, 2.3 * len(views)), squeeze=False)
+    for r, v in enumerate(views):
+        panels = (v.image, v.render,
+                  colorize(v.labels) if v.labels is not None else None,
+                  colorize(v.rendered_labels) if v.rendered_labels is not None else None)
+        for c, img in enumerate(panels):
+            ax = axes[r, c]
+            ax.axis("off")
+            if img is not None:
+                ax.imshow(img)
+            if r == 0:
+                ax.set_title(cols[c], fontsize=9)
+        axes[r, 0].text(-0.02, 0.5, v.title, transform=axes[r, 0].transAxes, rotation=90,
+                        ha="right", va="center", fontsize=8)
+    _save_figure(fig, path)
+
+
+def plot_iou(path: Path, iou_sets: dict[str, dict[str, float]]) -> None:
+    """`iou_sets`: set name (e.g. "training views") -> class name -> IoU (NaN/absent = not scored)."""
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    width = 0.8 / max(len(iou_sets), 1)
+    x = np.arange(len(CLASS_NAMES))
+    for k, (name, iou) in enumerate(iou_sets.items()):
+        vals = [iou.get(c, np.nan) if iou.get(c) is not None else np.nan for c in CLASS_NAMES]
+        ax.bar(x + (k - (len(iou_sets) - 1) / 2) * width, vals, width, label=name)
+    ax.set_xticks(x, CLASS_NAMES)
+    ax.set_ylim(0, 1)
+    ax.set_ylabel("IoU")
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("Per-class IoU")
+    _save_figure(fig, path)
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "—"
+    if isinstance(v, float):
+        return "—" if np.isnan(v) else f"{v:.3f}"
+    return str(v)
+
+
+def metrics_tables(m: dict) -> str:
+    """The markdown tables of a metrics.json dict (absent keys print as —)."""
+    rows = [
+        ("ATE [m]", "ate_train_m", "ate_val_m"),
+        ("PSNR [dB]", "psnr_train_db", "psnr_val_db"),
+        ("SSIM", "ssim_train", "ssim_val"),
+        ("mIoU (6 classes)", "miou_tv", "miou_ho"),
+        ("structural mIoU", "struct_miou_tv", "struct_miou_ho"),
+        ("tree mIoU", "tree_miou_tv", "tree_miou_ho"),
+    ]
+    out = ["| metric | training | validation / held-out |", "|---|---|---|"]
+    out += [f"| {name} | {_fmt(m.get(a))} | {_fmt(m.get(b))} |" for name, a, b in rows]
+    out += ["", "| class | IoU training views | IoU held-out |", "|---|---|---|"]
+    tv, ho = m.get("iou_tv") or {}, m.get("iou_ho") or {}
+    out += [f"| {c} | {_fmt(tv.get(c))} | {_fmt(ho.get(c))} |" for c in CLASS_NAMES]
+    out += ["", "| semantic point cloud | structural mIoU |", "|---|---|",
+            f"| naive first-view transfer | {_fmt(m.get('cloud_struct_miou_naive'))} |",
+            f"| fused (gates + voting) | {_fmt(m.get('cloud_struct_miou_fused'))} |",
+            "", "| run | value |", "|---|---|"]
+    for key in ("n_keyframes_train", "n_keyframes_val", "n_gaussians", "max_active_gaussians",
+                "steps_per_keyframe_median", "wall_s"):
+        out.append(f"| {key} | {_fmt(m.get(key))} |")
+    return "\n".join(out)
+
+
+def write_report(run_dir: Path, metrics: dict, trajectories: dict[str, tuple[np.ndarray, np.ndarray]],
+                 cloud_xyz: np.ndarray | None, cloud_labels: np.ndarray | None,
+                 views: list[SampleView], title: str = "ArborSplat-TI run") -> Path:
+    run_dir = Path(run_dir)
+    plot_trajectories(run_dir / "trajectories.png", trajectories, cloud_xyz, cloud_labels)
+    if views:
+        plot_views(run_dir / "views.png", views)
+    plot_iou(run_dir / "iou.png", {"training views": metrics.get("iou_tv") or {},
+                                   "held-out frames": metrics.get("iou_ho") or {}})
+    text = [f"# {title}", "",
+            "Protocol (paper Sec. IV-B): ATE = RMSE of keyframe robot positions after SE(3) Umeyama "
+            "alignment without scale, per traversal; PSNR/SSIM over the full image with sky black in "
+            "the target; labels = argmax of the rendered semantic channels, opacity < 0.1 → sky; IoU "
+            "from one confusion matrix pooled over all evaluated pixels, ignore pixels excluded, "
+            "classes absent from both reference and prediction left out.", "",
+            metrics_tables(metrics), "",
+            "## Trajectories", "", "![trajectories](trajectories.png)", ""]
+    if views:
+        text += ["## Sample views", "", "![views](views.png)", ""]
+    text += ["## Per-class IoU", "", "![iou](iou.png)", ""]
+    path = run_dir / "report.md"
+    atomic_write_text(path, "\n".join(text))
+    return path
