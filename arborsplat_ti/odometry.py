@@ -1,0 +1,354 @@
+"""LiDAR odometry with KISS-ICP (paper Sec. III, steps 1-2 of Fig. 1).
+
+`LidarOdometry.register` follows KISS-ICP's `KissICP.register_frame` step by step, built from the
+package's own components (preprocessor, voxelization, adaptive threshold, point-to-point ICP
+against a voxel-hash local map), with four changes that matter for our data:
+
+- Time. KISS-ICP deskews every point to the latest per-point time of the sweep, so the pose it
+  returns is the LiDAR pose at `scan stamp + max(t)` (our scan stamp is the sweep start, `t` the
+  seconds from it). That instant is the stamp of each pose in the track, and camera poses are
+  interpolated between these stamps. Without deskewing (or without per-point times) the scan is
+  treated as taken at one instant, the middle of its sweep.
+- Irregular intervals. The constant-velocity model (initial guess and deskew motion) is the last
+  motion rescaled on SE(3) to the new interval and to the sweep's time span, where KISS-ICP
+  assumes equal intervals; with a steady 10 Hz LiDAR this changes nothing.
+- Start-up. KISS-ICP deskews the first two sweeps with no motion and guesses identity for the
+  second, so a robot that is already driving smears its first sweeps into the map. Once the
+  second scan gives the motion, both sweeps are deskewed with it, the map is rebuilt and the
+  second scan registered again (in the synthetic test scene, a curve at 1.5 m/s: 19 cm of
+  error without, 2 mm with).
+- Bad scans. Non-finite points are dropped (logged); a scan with fewer than `min_points` usable
+  points keeps the constant-velocity prediction as its pose, marked "predicted", without touching
+  the map (or raises, `bad_scan="raise"`). A timestamp spread of zero disables deskewing for that
+  scan (KISS-ICP divides by it, and the NaN aborts the process).
+
+Frames. KISS-ICP registers in the LiDAR frame, where its range filter (about the sensor centre)
+and its model-deviation threshold (rotation times max range) are defined; the poses are then
+expressed for the robot: T_world_robot = T_robot_lidar · T_odom_lidar · T_robot_lidar⁻¹, with the
+odometry frame the LiDAR at the first registered scan. The world is therefore the robot frame at
+the first pose (identity there): the estimator cannot know the ground truth's frame, and the ATE
+alignment absorbs the difference.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import asdict, dataclass, fields
+
+import numpy as np
+from kiss_icp.config import KISSConfig
+from kiss_icp.config.config import AdaptiveThresholdConfig, DataConfig, MappingConfig, RegistrationConfig
+from kiss_icp.mapping import get_voxel_hash_map
+from kiss_icp.preprocess import get_preprocessor
+from kiss_icp.registration import get_registration
+from kiss_icp.threshold import get_threshold_estimator
+from kiss_icp.voxelization import voxel_down_sample
+from scipy.spatial.transform import Rotation
+
+from .data.reader import LidarScan
+from .geometry import interpolate_poses, invert
+
+log = logging.getLogger(__name__)
+
+BAD_SCAN_POLICIES = ("predict", "raise")
+_MIN_SWEEP_SPAN_S = 1e-6  # below this per-point time spread, deskewing is meaningless
+
+
+@dataclass
+class OdometryConfig:
+    """KISS-ICP settings for orchard rows, tuned on the simulated sequences (all six presets).
+
+    On 10-60 m routes they keep the keyframe ATE at 1-2 cm; against a first setting of voxel
+    0.25 m, 20 points per voxel and 40 m range (ATE 3.9 cm, 3.2 s per scan on pear harvesting
+    val) they cut the ICP time about tenfold: dense foliage fills every voxel, so the neighbour
+    search is bound by the points per voxel.
+    - voxel_size 0.4 m: 0.25-0.5 m gave the same ATE within noise; 0.3 m cost 2-3x the time.
+    - max_points_per_voxel 5 (not 20): same accuracy, a quarter of the neighbour tests.
+    - max_range 20 m (not 100 m): inside the rows nothing useful lies farther; the hedge and
+      tree line beyond are sparse and noisy. It also sets the local map radius and the rotation
+      weight of the adaptive threshold (2 · max_range · sin(θ/2)); 20 m beat 25 m, 15 m was worse.
+    - initial_threshold 2.0 m, adaptive: a smoothly driven robot rarely deviates from the
+      constant-velocity prediction by more than min_motion_th, so sigma mostly stays at its
+      initial value; 0.5 m or a fixed 0.3 m gave the same ATE here, and the KISS-ICP
+      maintainers' advice against "standstill" in repetitive corridors is a larger threshold.
+    - deskew on: a sweep spans 0.1 m of driving and up to 0.5 m at 20 m range in a turn.
+    """
+
+    voxel_size: float = 0.4             # map voxel [m]; ICP uses 1.5x this, the map 0.5x
+    max_range: float = 20.0             # points beyond [m] dropped; also the map radius and the rotation weight of the model deviation
+    min_range: float = 1.0              # points nearer [m] dropped (robot body, the operator)
+    deskew: bool = True                 # motion-compensate each sweep with its per-point times
+    max_points_per_voxel: int = 5
+    initial_threshold: float = 2.0      # adaptive threshold sigma [m] before any motion sample
+    fixed_threshold: float | None = None  # fixed sigma [m] instead of the adaptive one
+    min_motion_th: float = 0.1          # model deviations [m] below this do not feed the adaptive threshold
+    max_num_iterations: int = 500
+    convergence_criterion: float = 1e-4
+    max_num_threads: int = 0            # 0: as many as TBB sees
+    min_points: int = 100               # fewer usable points: the scan is bad (see bad_scan)
+    bad_scan: str = "predict"           # "predict": keep constant velocity; "raise": ValueError
+
+    def __post_init__(self):
+        if not 0 < self.voxel_size:
+            raise ValueError(f"voxel_size must be positive, got {self.voxel_size}")
+        if not 0 <= self.min_range < self.max_range:
+            raise ValueError(f"need 0 <= min_range < max_range, got {self.min_range}, {self.max_range}")
+        if self.fixed_threshold is not None and not self.fixed_threshold > 0:
+            raise ValueError(f"fixed_threshold must be positive or None, got {self.fixed_threshold}")
+        if self.bad_scan not in BAD_SCAN_POLICIES:
+            raise ValueError(f"bad_scan must be one of {BAD_SCAN_POLICIES}, got {self.bad_scan!r}")
+        if self.min_points < 1:
+            raise ValueError(f"min_points must be >= 1, got {self.min_points}")
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "OdometryConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = set(values) - known
+        if unknown:
+            raise ValueError(f"unknown odometry settings {sorted(unknown)}; known: {sorted(known)}")
+        return cls(**values)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def kiss_config(self) -> KISSConfig:
+        return KISSConfig(
+            data=DataConfig(max_range=self.max_range, min_range=self.min_range, deskew=self.deskew),
+            mapping=MappingConfig(voxel_size=self.voxel_size, max_points_per_voxel=self.max_points_per_voxel),
+            registration=RegistrationConfig(max_num_iterations=self.max_num_iterations,
+                                            convergence_criterion=self.convergence_criterion,
+                                            max_num_threads=self.max_num_threads),
+            adaptive_threshold=AdaptiveThresholdConfig(fixed_threshold=self.fixed_threshold,
+                                                       initial_threshold=self.initial_threshold,
+                                                       min_motion_th=self.min_motion_th),
+        )
+
+
+@dataclass(frozen=True)
+class ScanPose:
+    """The odometry result of one scan."""
+
+    scan_stamp_ns: int          # the scan's stamp (sweep start)
+    stamp_ns: int               # the instant the pose belongs to (see the module docstring)
+    T_world_robot: np.ndarray   # (4, 4)
+    status: str                 # "registered" or "predicted" (bad scan, constant velocity)
+    n_points: int               # points left after cleaning and the range filter
+    seconds: float              # wall time of `register`
+
+
+def _hat(w: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def se3_power(T: np.ndarray, f: float) -> np.ndarray:
+    """exp(f · log(T)) for a rigid transform T: the same screw motion, f times as far."""
+    if f == 1.0:
+        return T
+    phi = Rotation.from_matrix(T[:3, :3]).as_rotvec()
+    th = float(np.linalg.norm(phi))
+    K = _hat(phi)
+    if th < 1e-6:  # series expansions of V and V⁻¹
+        V_inv = np.eye(3) - K / 2 + K @ K / 12
+    else:
+        V_inv = np.eye(3) - K / 2 + (1 - th * np.sin(th) / (2 * (1 - np.cos(th)))) / th ** 2 * (K @ K)
+    rho = f * (V_inv @ T[:3, 3])
+    th_f, K_f = f * th, f * K
+    if abs(th_f) < 1e-6:
+        V = np.eye(3) + K_f / 2 + K_f @ K_f / 6
+    else:
+        V = (np.eye(3) + (1 - np.cos(th_f)) / th_f ** 2 * K_f
+             + (th_f - np.sin(th_f)) / th_f ** 3 * (K_f @ K_f))
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_rotvec(f * phi).as_matrix()
+    out[:3, 3] = V @ rho
+    return out
+
+
+class LidarOdometry:
+    """KISS-ICP odometry of one traversal; keeps the pose of every scan (the pose track)."""
+
+    def __init__(self, config: OdometryConfig, T_robot_lidar: np.ndarray):
+        self.config = config
+        kiss = config.kiss_config()
+        self._T_robot_lidar = np.asarray(T_robot_lidar, dtype=np.float64)
+        self._T_lidar_robot = invert(self._T_robot_lidar)
+        self._preprocessor = get_preprocessor(kiss)
+        self._threshold = get_threshold_estimator(kiss)
+        self._registration = get_registration(kiss)
+        self._map = get_voxel_hash_map(kiss)
+        self._last_pose = np.eye(4)     # T_odom_lidar at the last pose stamp
+        self._last_delta = np.eye(4)    # LiDAR motion over the last interval
+        self._last_dt_ns = 0            # length of that interval (0: no motion known yet)
+        self._first_sweep: tuple | None = None  # (points, times, span) of the first sweep, until the second
+        self.track: list[ScanPose] = []
+
+    # ----------------------------------------------------------------------------------------
+    def register_scan(self, scan: LidarScan) -> ScanPose | None:
+        return self.register(scan.stamp_ns, scan.points, scan.t)
+
+    def register(self, stamp_ns: int, points: np.ndarray, t: np.ndarray | None = None) -> ScanPose | None:
+        """Register one sweep: (N, 3) sensor-frame points, (N,) seconds from the sweep start `stamp_ns`.
+
+        Returns the scan's pose, or None for a bad first scan (nothing to predict from yet)."""
+        start = time.perf_counter()
+        # Check shapes, drop non-finite points (logged)
+        pts, times = self._clean(stamp_ns, points, t)
+        # The instant of this pose, and the per-point times KISS-ICP deskews with (empty: none)
+        pose_ns, span_s, timestamps = self._timing(stamp_ns, times)
+        # Constant velocity: the last motion rescaled to the new interval and to this sweep's span
+        prediction, sweep_motion = self._constant_velocity(pose_ns, span_s)
+        # Motion compensation and range filter (KISS-ICP's preprocessor)
+        frame = self._preprocess(pts, timestamps, sweep_motion)
+        # Too few points to register: keep the prediction (or raise), the map stays as it is
+        if len(frame) < self.config.min_points:
+            return self._bad_scan(stamp_ns, pose_ns, prediction, len(frame), start)
+        # Voxelize: the map takes the fine cloud, ICP the coarse one
+        frame_downsample, source = self._voxelize(frame)
+        # Initial guess: the last pose moved by the predicted motion
+        initial_guess = self._last_pose @ prediction
+        # ICP against the local map (the first scan only seeds the map)
+        new_pose = self._align(source, initial_guess)
+        # Second scan: the motion is known now, so deskew the first two sweeps with it and register again
+        if self._first_sweep is not None and self.track:
+            new_pose, frame_downsample = self._redo_start(pts, timestamps, span_s, pose_ns, new_pose)
+        # The deviation from the prediction feeds the adaptive threshold
+        self._threshold.update_model_deviation(invert(initial_guess) @ new_pose)
+        # Add the scan to the local map at its pose (and drop voxels beyond max_range)
+        self._map.update(frame_downsample, new_pose)
+        # Keep the first sweep until the second scan gives the motion to deskew it with
+        self._first_sweep = (pts, timestamps, span_s) if not self.track and len(timestamps) else None
+        # Keep the motion and the pose for the next scan
+        return self._accept(stamp_ns, pose_ns, new_pose, "registered", len(frame), start)
+
+    def _preprocess(self, pts, timestamps, motion) -> np.ndarray:
+        return self._preprocessor.preprocess(pts, timestamps, motion) if len(pts) else pts
+
+    def _voxelize(self, frame) -> tuple[np.ndarray, np.ndarray]:
+        frame_downsample = voxel_down_sample(frame, self.config.voxel_size * 0.5)
+        return frame_downsample, voxel_down_sample(frame_downsample, self.config.voxel_size * 1.5)
+
+    def _align(self, source, initial_guess) -> np.ndarray:
+        """KISS-ICP's ICP: correspondences within 3 sigma, robust kernel sigma (adaptive threshold)."""
+        if self._map.empty():
+            return initial_guess
+        sigma = self._threshold.get_threshold()
+        return self._registration.align_points_to_map(
+            points=source, voxel_map=self._map, initial_guess=initial_guess,
+            max_correspondance_distance=3 * sigma, kernel=sigma,
+        )
+
+    def _redo_start(self, pts, timestamps, span_s, pose_ns, new_pose) -> tuple[np.ndarray, np.ndarray]:
+        """Start-up: KISS-ICP deskews the first two sweeps with no motion (none is known), which
+        smears a moving start (at 1 m/s and 15 deg/s, 0.1 m and 0.5 m at 20 m range) into the map
+        every later scan registers against. Deskew both with the motion just estimated, rebuild the
+        map from the first sweep, and register the second sweep again from its first estimate."""
+        first_pts, first_times, first_span_s = self._first_sweep
+        dt_ns = pose_ns - self.track[-1].stamp_ns
+        delta = invert(self._last_pose) @ new_pose
+        self._map.clear()
+        first = self._preprocess(first_pts, first_times, se3_power(delta, first_span_s * 1e9 / dt_ns))
+        self._map.update(self._voxelize(first)[0], self._last_pose)
+        frame_downsample, source = self._voxelize(
+            self._preprocess(pts, timestamps, se3_power(delta, span_s * 1e9 / dt_ns)))
+        return self._align(source, new_pose), frame_downsample
+
+    # ----------------------------------------------------------------------------------------
+    def _clean(self, stamp_ns, points, t) -> tuple[np.ndarray, np.ndarray | None]:
+        pts = np.asarray(points, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise ValueError(f"scan {stamp_ns}: points must be (N, 3), got shape {pts.shape}")
+        times = None if t is None else np.asarray(t, dtype=np.float64).reshape(-1)
+        if times is not None and len(times) != len(pts):
+            raise ValueError(f"scan {stamp_ns}: {len(times)} point times for {len(pts)} points")
+        ok = np.isfinite(pts).all(axis=1)
+        if times is not None:
+            ok &= np.isfinite(times)
+        if not ok.all():
+            log.warning("scan %d: dropped %d non-finite points of %d", stamp_ns, int((~ok).sum()), len(pts))
+            pts = pts[ok]
+            times = None if times is None else times[ok]
+        return pts, times
+
+    def _timing(self, stamp_ns: int, times: np.ndarray | None) -> tuple[int, float, np.ndarray]:
+        no_times = np.zeros(0)
+        if times is None or len(times) == 0:
+            return int(stamp_ns), 0.0, no_times
+        t_min, t_max = float(times.min()), float(times.max())
+        span = t_max - t_min
+        if self.config.deskew and span > _MIN_SWEEP_SPAN_S:
+            return int(stamp_ns) + int(round(t_max * 1e9)), span, times
+        if self.config.deskew and len(times) > 1:
+            log.warning("scan %d: per-point times span %.3g s: not deskewed", stamp_ns, span)
+        return int(stamp_ns) + int(round((t_min + t_max) / 2 * 1e9)), 0.0, no_times
+
+    def _constant_velocity(self, pose_ns: int, span_s: float) -> tuple[np.ndarray, np.ndarray]:
+        if self.track and pose_ns <= self.track[-1].stamp_ns:
+            raise ValueError(f"scan pose at {pose_ns} ns is not after the previous one "
+                             f"({self.track[-1].stamp_ns} ns): scans must come in time order")
+        if self._last_dt_ns == 0:
+            return np.eye(4), np.eye(4)
+        dt_ns = pose_ns - self.track[-1].stamp_ns
+        prediction = se3_power(self._last_delta, dt_ns / self._last_dt_ns)
+        sweep_motion = se3_power(self._last_delta, span_s * 1e9 / self._last_dt_ns)
+        return prediction, sweep_motion
+
+    def _bad_scan(self, stamp_ns, pose_ns, prediction, n_points, start) -> ScanPose | None:
+        why = f"scan {stamp_ns}: {n_points} usable points (min_points={self.config.min_points})"
+        if self.config.bad_scan == "raise":
+            raise ValueError(why)
+        if not self.track:
+            log.warning("%s: skipped (no earlier pose to predict from)", why)
+            return None
+        log.warning("%s: pose predicted at constant velocity", why)
+        self._first_sweep = None  # a predicted second pose gives no motion to redo the start with
+        return self._accept(stamp_ns, pose_ns, self._last_pose @ prediction, "predicted", n_points, start)
+
+    def _accept(self, stamp_ns, pose_ns, new_pose, status, n_points, start) -> ScanPose:
+        if self.track:
+            self._last_delta = invert(self._last_pose) @ new_pose
+            self._last_dt_ns = pose_ns - self.track[-1].stamp_ns
+        self._last_pose = new_pose
+        T_world_robot = self._T_robot_lidar @ new_pose @ self._T_lidar_robot
+        pose = ScanPose(int(stamp_ns), int(pose_ns), T_world_robot, status, int(n_points),
+                        time.perf_counter() - start)
+        self.track.append(pose)
+        return pose
+
+    # ----------------------------------------------------------------------------------------
+    @property
+    def stamps_ns(self) -> np.ndarray:
+        """(K,) int64 stamps of the poses in the track."""
+        return np.array([p.stamp_ns for p in self.track], dtype=np.int64)
+
+    @property
+    def T_world_robot(self) -> np.ndarray:
+        """(K, 4, 4) estimated robot poses of the track."""
+        return np.array([p.T_world_robot for p in self.track]).reshape(-1, 4, 4)
+
+    @property
+    def latest_stamp_ns(self) -> int | None:
+        return self.track[-1].stamp_ns if self.track else None
+
+    def covers(self, stamp_ns: int) -> bool:
+        """Whether `stamp_ns` lies within the track, so its pose is interpolated, not extrapolated."""
+        return bool(self.track) and self.track[0].stamp_ns <= stamp_ns <= self.track[-1].stamp_ns
+
+    def poses_at(self, stamps_ns) -> np.ndarray:
+        """Robot poses at `stamps_ns` ((Q,) or scalar) interpolated in the track: (Q, 4, 4) or (4, 4).
+
+        Linear in position, slerp in rotation between the two bracketing scan poses (at 10 Hz
+        this is within a millimetre of KISS-ICP's constant-twist motion). Stamps outside the
+        track raise ValueError."""
+        scalar = np.ndim(stamps_ns) == 0
+        q = np.atleast_1d(np.asarray(stamps_ns, dtype=np.int64))
+        stamps = self.stamps_ns
+        if not len(stamps):
+            raise ValueError("no pose registered yet")
+        if (q < stamps[0]).any() or (q > stamps[-1]).any():
+            raise ValueError(f"stamp outside the odometry track [{stamps[0]}, {stamps[-1]}] ns "
+                             "(poses are interpolated, never extrapolated)")
+        # Only the poses bracketing each query take part (the track may be long).
+        hi = np.clip(np.searchsorted(stamps, q), 0, len(stamps) - 1)
+        keep = np.unique(np.concatenate([hi, np.maximum(hi - 1, 0)]))
+        out = interpolate_poses(stamps[keep], np.array([self.track[k].T_world_robot for k in keep]), q)
+        return out[0] if scalar else out

@@ -1,0 +1,364 @@
+"""LiDAR odometry (KISS-ICP), keyframe selection and tracking.
+
+Two kinds of data: a synthetic point scene swept by a rotating LiDAR with per-point times
+(exact ground truth, checks the time and frame conventions and the bad-input paths in seconds),
+and short sequences from the orchard simulator (the accuracy targets of the issue)."""
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+import pytest
+from scipy.linalg import expm, logm
+from scipy.spatial.transform import Rotation
+
+from arborsplat_ti.geometry import invert, rotation_angle
+from arborsplat_ti.keyframes import KeyframeSelector
+from arborsplat_ti.odometry import LidarOdometry, OdometryConfig, se3_power
+
+PERIOD_S = 0.1
+START_NS = 1_700_000_000_000_000_000
+
+
+# --------------------------------------------------------------------------------------------
+# Synthetic sweeps
+# --------------------------------------------------------------------------------------------
+def synthetic_scene(rng) -> np.ndarray:
+    """World points: a bumpy ground and scattered vertical cylinders (trunks, posts)."""
+    g = rng.uniform(-30, 30, size=(30000, 2))
+    parts = [np.c_[g, 0.05 * np.sin(1.3 * g[:, 0]) * np.cos(0.7 * g[:, 1])]]
+    for _ in range(90):
+        c, r, h = rng.uniform(-28, 28, 2), rng.uniform(0.05, 0.4), rng.uniform(0.5, 3.0)
+        a, z = rng.uniform(0, 2 * np.pi, 300), rng.uniform(0, h, 300)
+        parts.append(np.c_[c[0] + r * np.cos(a), c[1] + r * np.sin(a), z])
+    return np.concatenate(parts)
+
+
+def robot_pose(t: float) -> np.ndarray:
+    """Ground truth T_world_robot: a left curve at 1.5 m/s and 0.3 rad/s."""
+    T = np.eye(4)
+    yaw = 0.3 * t
+    T[:3, :3] = Rotation.from_euler("z", yaw).as_matrix()
+    T[:3, 3] = [5.0 * np.sin(yaw), 5.0 * (1 - np.cos(yaw)), 0.0]
+    return T
+
+
+T_ROBOT_LIDAR = np.eye(4)
+T_ROBOT_LIDAR[:3, :3] = Rotation.from_euler("xyz", [2, -8, 90], degrees=True).as_matrix()
+T_ROBOT_LIDAR[:3, 3] = [0.4, 0.1, 1.2]
+
+
+def synthetic_sweeps(n: int, seed: int = 0):
+    """(stamp_ns, points in the LiDAR frame at their own time, per-point t) for n sweeps."""
+    rng = np.random.default_rng(seed)
+    world = synthetic_scene(rng)
+    out = []
+    for k in range(n):
+        t0 = k * PERIOD_S
+        T0 = robot_pose(t0) @ T_ROBOT_LIDAR
+        local = (world - T0[:3, 3]) @ T0[:3, :3]
+        r = np.linalg.norm(local, axis=1)
+        sel = (r > 1.0) & (r < 30.0) & (rng.random(len(world)) < 0.5)
+        # Azimuth decides when the beam sees a point; 256 time bins per sweep (< 0.3 mm of motion).
+        az = np.mod(np.arctan2(local[sel, 1], local[sel, 0]), 2 * np.pi)
+        bins = np.minimum((az / (2 * np.pi) * 256).astype(int), 255)
+        t_bin = (np.arange(256) + 0.5) / 256 * PERIOD_S
+        T = np.array([robot_pose(t0 + tb) @ T_ROBOT_LIDAR for tb in t_bin])[bins]  # (N, 4, 4)
+        pts = np.einsum("nji,nj->ni", T[:, :3, :3], world[sel] - T[:, :3, 3])  # R^T (p - o)
+        out.append((START_NS + int(round(t0 * 1e9)), pts.astype(np.float32), t_bin[bins].astype(np.float32)))
+    return out
+
+
+def gt_relative(stamps_ns) -> np.ndarray:
+    """Ground truth at the stamps, in the estimate's world: the robot frame at the first pose."""
+    T = np.array([robot_pose((s - START_NS) / 1e9) for s in stamps_ns])
+    return invert(T[0]) @ T
+
+
+@pytest.fixture(scope="module")
+def sweeps():
+    return synthetic_sweeps(24)
+
+
+def run(sweeps, config=None, edit=None):
+    odo = LidarOdometry(config or OdometryConfig(), T_ROBOT_LIDAR)
+    for k, (stamp, pts, t) in enumerate(sweeps):
+        if edit is not None:
+            pts, t = edit(k, pts, t)
+        odo.register(stamp, pts, t)
+    return odo
+
+
+# --------------------------------------------------------------------------------------------
+# Conventions
+# --------------------------------------------------------------------------------------------
+def test_se3_power_matches_the_matrix_exponential():
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec([0.1, -0.2, 0.3]).as_matrix()
+    T[:3, 3] = [1.0, 2.0, 3.0]
+    for f in (0.0, 0.5, 0.999, 2.0, -1.0):
+        np.testing.assert_allclose(se3_power(T, f), expm(f * logm(T)).real, atol=1e-12)
+    small = np.eye(4)
+    small[:3, :3] = Rotation.from_rotvec([1e-8, 0, 0]).as_matrix()
+    small[:3, 3] = [0.1, 0, 0]
+    np.testing.assert_allclose(se3_power(small, 0.5)[:3, 3], [0.05, 0, 0], atol=1e-12)
+
+
+def test_pose_stamps_are_the_sweep_ends_and_poses_follow_ground_truth(sweeps):
+    odo = run(sweeps)
+    assert [p.status for p in odo.track] == ["registered"] * len(sweeps)
+    # KISS-ICP deskews to the latest point: each pose belongs to scan stamp + max(t), exactly.
+    expected = [s + int(round(float(t.max()) * 1e9)) for s, _, t in sweeps]
+    assert odo.stamps_ns.tolist() == expected
+    np.testing.assert_allclose(odo.T_world_robot[0], np.eye(4), atol=1e-12)  # world = first robot pose
+    gt = gt_relative(odo.stamps_ns)
+    err = np.linalg.norm(odo.T_world_robot[:, :3, 3] - gt[:, :3, 3], axis=1)
+    assert err.max() < 0.01, err
+    rot = [rotation_angle(a[:3, :3].T @ b[:3, :3]) for a, b in zip(odo.T_world_robot, gt)]
+    assert np.degrees(max(rot)) < 0.2
+
+
+def test_deskewing_beats_no_deskewing_on_a_fast_curve(sweeps):
+    def final_error(odo):
+        gt = gt_relative(odo.stamps_ns)
+        return np.linalg.norm(odo.T_world_robot[-1, :3, 3] - gt[-1, :3, 3])
+    assert final_error(run(sweeps)) < 0.5 * final_error(run(sweeps, OdometryConfig(deskew=False)))
+
+
+def test_poses_at_interpolates_between_scan_poses_and_never_extrapolates(sweeps):
+    odo = run(sweeps[:6])
+    stamps, poses = odo.stamps_ns, odo.T_world_robot
+    np.testing.assert_allclose(odo.poses_at(stamps), poses, atol=1e-12)
+    mid = (stamps[2] + stamps[3]) // 2
+    T = odo.poses_at(mid)
+    np.testing.assert_allclose(T[:3, 3], (poses[2, :3, 3] + poses[3, :3, 3]) / 2, atol=1e-6)
+    half = rotation_angle(poses[2, :3, :3].T @ T[:3, :3])
+    assert half == pytest.approx(rotation_angle(poses[2, :3, :3].T @ poses[3, :3, :3]) / 2, rel=1e-4)
+    assert odo.covers(mid) and not odo.covers(stamps[0] - 1) and not odo.covers(stamps[-1] + 1)
+    with pytest.raises(ValueError, match="never extrapolated"):
+        odo.poses_at(stamps[-1] + 1)
+    with pytest.raises(ValueError, match="never extrapolated"):
+        odo.poses_at([stamps[0] - 1, mid])
+
+
+# --------------------------------------------------------------------------------------------
+# Bad inputs
+# --------------------------------------------------------------------------------------------
+def test_empty_scan_keeps_constant_velocity_and_tracking_continues(sweeps, caplog):
+    with caplog.at_level(logging.WARNING):
+        odo = run(sweeps, edit=lambda k, p, t: (p[:0], t[:0]) if k == 10 else (p, t))
+    assert odo.track[10].status == "predicted" and odo.track[10].n_points == 0
+    assert "pose predicted at constant velocity" in caplog.text
+    assert len(odo.track) == len(sweeps)
+    gt = gt_relative(odo.stamps_ns)
+    err = np.linalg.norm(odo.T_world_robot[:, :3, 3] - gt[:, :3, 3], axis=1)
+    assert err.max() < 0.02, err
+
+
+def test_nan_points_are_dropped_with_a_warning(sweeps, caplog):
+    def poison(k, p, t):
+        p = p.copy()
+        t = t.copy()
+        p[::50, 1] = np.nan
+        t[1::70] = np.inf
+        return p, t
+    with caplog.at_level(logging.WARNING):
+        odo = run(sweeps[:8], edit=poison)
+    assert "non-finite points" in caplog.text
+    assert all(p.status == "registered" for p in odo.track)
+    gt = gt_relative(odo.stamps_ns)
+    assert np.abs(odo.T_world_robot[:, :3, 3] - gt[:, :3, 3]).max() < 0.01
+
+
+def test_bad_scan_raises_when_asked_and_bad_shapes_always_raise(sweeps):
+    odo = LidarOdometry(OdometryConfig(bad_scan="raise"), T_ROBOT_LIDAR)
+    stamp, pts, t = sweeps[0]
+    with pytest.raises(ValueError, match="usable points"):
+        odo.register(stamp, pts[:10], t[:10])
+    with pytest.raises(ValueError, match=r"must be \(N, 3\)"):
+        odo.register(stamp, pts[:, :2], t)
+    with pytest.raises(ValueError, match="point times"):
+        odo.register(stamp, pts, t[:-1])
+    odo.register(stamp, pts, t)
+    with pytest.raises(ValueError, match="time order"):
+        odo.register(stamp, pts, t)
+    with pytest.raises(ValueError, match="bad_scan"):
+        OdometryConfig(bad_scan="ignore")
+    with pytest.raises(ValueError, match="unknown odometry settings"):
+        OdometryConfig.from_dict({"voxel": 0.2})
+
+
+def test_empty_first_scan_is_skipped_and_the_next_one_anchors_the_world(sweeps, caplog):
+    with caplog.at_level(logging.WARNING):
+        odo = run(sweeps[:5], edit=lambda k, p, t: (p[:0], t[:0]) if k == 0 else (p, t))
+    assert "no earlier pose to predict from" in caplog.text
+    assert len(odo.track) == 4 and odo.track[0].scan_stamp_ns == sweeps[1][0]
+    np.testing.assert_allclose(odo.T_world_robot[0], np.eye(4), atol=1e-12)
+
+
+def test_scans_without_time_spread_are_registered_without_deskewing(sweeps, caplog):
+    # KISS-ICP divides by the spread of the per-point times (and aborts the process on NaN).
+    with caplog.at_level(logging.WARNING):
+        odo = run(sweeps[:5], edit=lambda k, p, t: (p, np.zeros_like(t)))
+    assert "not deskewed" in caplog.text
+    assert odo.stamps_ns.tolist() == [s for s, _, _ in sweeps[:5]]  # no time spread: the stamp itself
+    odo = run(sweeps[:5], edit=lambda k, p, t: (p, None))
+    assert len(odo.track) == 5
+
+
+# --------------------------------------------------------------------------------------------
+# Keyframe selection
+# --------------------------------------------------------------------------------------------
+def test_keyframe_selector_thresholds():
+    sel = KeyframeSelector(translation_m=1.0, rotation_deg=15.0)
+    def pose(x, yaw_deg):
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_euler("z", yaw_deg, degrees=True).as_matrix()
+        T[0, 3] = x
+        return T
+    decisions = [sel.offer(pose(x, 0.0)) for x in np.arange(0.0, 3.05, 0.1)]
+    assert np.flatnonzero(decisions).tolist() == [0, 10, 20, 30]  # first frame, then every 1.0 m
+    assert not sel.offer(pose(3.0, 14.9))
+    assert sel.offer(pose(3.0, 15.1))
+    assert not sel.offer(pose(3.5, 20.0))  # measured from the last keyframe
+    with pytest.raises(ValueError):
+        KeyframeSelector(0.0, 15.0)
+    assert math.isclose(KeyframeSelector(2.0, 30.0).rotation_rad, math.pi / 6)
+
+
+# --------------------------------------------------------------------------------------------
+# Simulated orchard sequences (generated once per module)
+# --------------------------------------------------------------------------------------------
+SIM_FRAMES = 70          # the shortest train route that holds the whole U-turn
+SIM_VAL_FRAMES = 30
+
+
+@pytest.fixture(scope="module")
+def sim_root(tmp_path_factory):
+    return tmp_path_factory.mktemp("orchards")
+
+
+def _generate(root, preset):
+    from arborsplat_ti.sim.generate import generate
+    out = root / preset
+    if not out.exists():
+        generate(preset, out, frames=SIM_FRAMES, val_frames=SIM_VAL_FRAMES, width=64, height=40, seed=0,
+                 progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def tracked(sim_root):
+    """preset -> (sequence dir, output dir, {traversal: TraversalTrack}) for both harvesting presets."""
+    from arborsplat_ti.data.reader import open_sequence
+    from arborsplat_ti.keyframes import track_sequence
+    out = {}
+    for preset in ("pear_harvesting", "apple_harvesting"):
+        seq_dir = _generate(sim_root, preset)
+        run_dir = sim_root / f"run_{preset}"
+        out[preset] = (seq_dir, run_dir, track_sequence(open_sequence(seq_dir), OdometryConfig(), run_dir))
+    return out
+
+
+@pytest.mark.parametrize("preset", ["pear_harvesting", "apple_harvesting"])
+def test_harvesting_ate_well_under_10_cm(tracked, preset):
+    _, _, tracks = tracked[preset]
+    assert set(tracks) == {"train", "val"}
+    for name, tr in tracks.items():
+        assert tr.n_predicted == 0
+        assert tr.ate is not None and tr.ate.n == len(tr.keyframes) >= 3
+        assert tr.ate.rmse < 0.05, (preset, name, tr.ate.rmse)
+        # the scans cover the traversal: every camera frame but the one exposed during the first sweep
+        assert len(tr.frame_stamps_ns) >= (SIM_VAL_FRAMES if name == "val" else SIM_FRAMES) - 2
+
+
+def test_keyframe_spacing_follows_the_thresholds(tracked):
+    _, _, tracks = tracked["pear_harvesting"]
+    for tr in tracks.values():
+        kf_stamps = tr.keyframe_stamps_ns
+        assert kf_stamps[0] == tr.frame_stamps_ns[0]  # the first posed frame is a keyframe
+        is_kf = np.isin(tr.frame_stamps_ns, kf_stamps)
+        last = None
+        for T, kf in zip(tr.frame_poses, is_kf):
+            if last is not None:
+                moved = np.linalg.norm(T[:3, 3] - last[:3, 3])
+                turned = np.degrees(rotation_angle(last[:3, :3].T @ T[:3, :3]))
+                assert kf == (moved >= 1.0 or turned >= 15.0)
+            if kf:
+                last = T
+        # on the ground truth, keyframes are a metre apart on straights (0.1 m per frame), closer
+        # in the U-turn, where 15 deg come first (radius 1.9 m: 0.5 m of arc)
+        gt = np.array([k.T_world_robot_gt for k in tr.keyframes])
+        steps = np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1)
+        assert np.all(steps > 0.4) and np.all(steps < 1.2), steps
+
+
+def test_keyframes_are_released_online_with_interpolated_poses(tracked):
+    from arborsplat_ti.data.reader import open_sequence
+    from arborsplat_ti.keyframes import stream_keyframes
+    seq_dir, _, tracks = tracked["pear_harvesting"]
+    val = open_sequence(seq_dir).val
+    odo = LidarOdometry(OdometryConfig(), val.calibration.T_robot_lidar)
+    released = []
+    for kf in stream_keyframes(val, odo, KeyframeSelector(1.0, 15.0)):
+        stamps = odo.stamps_ns
+        # released by the first scan pose at or after the frame: interpolated, as early as possible
+        assert stamps[-2] < kf.stamp_ns <= stamps[-1]
+        np.testing.assert_allclose(kf.T_world_robot, odo.poses_at(kf.stamp_ns), atol=1e-12)
+        np.testing.assert_allclose(kf.T_world_robot_gt, val.gt_pose_at(kf.stamp_ns), atol=1e-12)
+        assert kf.index == len(released)
+        released.append(kf)
+        if len(released) == 3:
+            break  # the stream is lazy: stopping here leaves the later scans unread
+    assert len(odo.track) < len(val.scan_files)
+    batch = tracks["val"].keyframes[:3]
+    assert [k.stamp_ns for k in released] == [k.stamp_ns for k in batch]  # deterministic
+    np.testing.assert_allclose([k.T_world_robot for k in released], [k.T_world_robot for k in batch], atol=1e-9)
+
+
+def test_tum_outputs_and_ate_agree_with_evo(tracked):
+    from evo.core import metrics, sync
+    from evo.tools import file_interface
+    from arborsplat_ti.evaluation.trajectory import read_tum
+    for preset, (_, run_dir, tracks) in tracked.items():
+        for name, tr in tracks.items():
+            est_stamps, est = read_tum(run_dir / f"keyframes_{name}.tum")
+            gt_stamps, gt = read_tum(run_dir / f"gt_{name}.tum")
+            assert est_stamps.tolist() == gt_stamps.tolist() == tr.keyframe_stamps_ns.tolist()
+            np.testing.assert_allclose(est, tr.keyframe_poses, atol=1e-5)
+            odo_stamps, _ = read_tum(run_dir / f"odometry_{name}.tum")
+            assert odo_stamps.tolist() == [s.stamp_ns for s in tr.scans]
+            ref = file_interface.read_tum_trajectory_file(str(run_dir / f"gt_{name}.tum"))
+            e = file_interface.read_tum_trajectory_file(str(run_dir / f"keyframes_{name}.tum"))
+            ref, e = sync.associate_trajectories(ref, e, max_diff=1e-6)
+            e.align(ref, correct_scale=False)
+            ape = metrics.APE(metrics.PoseRelation.translation_part)
+            ape.process_data((ref, e))
+            assert ape.get_statistic(metrics.StatisticsType.rmse) == pytest.approx(tr.ate.rmse, abs=2e-5)
+
+
+def test_bad_scans_on_disk_are_survived(tracked, tmp_path, caplog):
+    import shutil
+    from arborsplat_ti.data import formats
+    from arborsplat_ti.data.reader import open_sequence
+    from arborsplat_ti.keyframes import track_traversal
+    seq_dir = tracked["pear_harvesting"][0]
+    copy = tmp_path / "seq"
+    shutil.copytree(seq_dir, copy)
+    for path in sorted((copy / "val" / "ouster" / "points").glob("*.ply"))[18:]:
+        path.unlink()  # a short traversal keeps the test fast; its later frames get no pose
+    scans = open_sequence(copy).val.scan_files
+    empty_path, nan_path = scans[6][1], scans[10][1]
+    formats.write_lidar_scan(empty_path, np.zeros((0, 3)), np.zeros(0), np.zeros(0))
+    cols = formats.read_ply(nan_path)
+    pts = np.stack([cols["x"], cols["y"], cols["z"]], axis=1)
+    pts[::7] = np.nan
+    formats.write_lidar_scan(nan_path, pts, cols["intensity"], cols["t"])
+    with caplog.at_level(logging.WARNING):
+        tr = track_traversal(open_sequence(copy).val)
+    status = [s.status for s in tr.scans]
+    assert len(status) == 18 and status[6] == "predicted" and status.count("predicted") == 1
+    assert tr.scans[10].status == "registered" and tr.scans[10].n_points > 1000  # NaN rows dropped
+    assert "pose predicted at constant velocity" in caplog.text
+    assert tr.ate.n >= 2 and tr.ate.rmse < 0.03
