@@ -1,0 +1,29 @@
+"""3D label transfer (paper Sec. III-D): the semantic point cloud built beside the Gaussian map.
+
+    from arborsplat_ti.fusion import FusionHelper, FusionInput
+    helper = FusionHelper(FusionConfig(), publish_path=run_dir / "semantic_cloud.ply")
+    helper.put(FusionInput.from_keyframe(keyframe, target))    # per keyframe, never blocks
+    result = helper.close()                                   # result.fused, result.naive
+
+- `cloud.SemanticCloud`: naive first-view transfer and the fused cloud (in-process);
+- `overshoot`, `voting`, `height_gate`: the three steps (Taichi accumulation in kernels/voxel_vote.py);
+- `helper.FusionHelper`: the helper process; `scoring`: z-buffered projection onto reference frames;
+- `sequence.fuse_sequence`: both traversals with ground-truth poses (tools/fuse.py).
+"""
+from .cloud import KeyframeFusionStats, SemanticCloud, keyframe_observations
+from .config import FusionConfig
+from .height_gate import HeightGateStats, height_gate
+from .helper import FusionHelper, FusionHelperError, FusionResult, FusionStatus
+from .overshoot import MonoAffine, fit_mono_affine, overshoot_discard
+from .records import FusionInput, SemanticCloudPoints
+from .scoring import CloudScore, ReferenceView, project_labels, score_cloud, score_clouds
+from .sequence import fuse_sequence
+from .voting import FirstLabelGrid, VoteGrid, observation_weights, vote
+
+__all__ = [
+    "KeyframeFusionStats", "SemanticCloud", "keyframe_observations", "FusionConfig", "HeightGateStats",
+    "height_gate", "FusionHelper", "FusionHelperError", "FusionResult", "FusionStatus", "MonoAffine",
+    "fit_mono_affine", "overshoot_discard", "FusionInput", "SemanticCloudPoints", "CloudScore",
+    "ReferenceView", "project_labels", "score_cloud", "score_clouds", "fuse_sequence", "FirstLabelGrid",
+    "VoteGrid", "observation_weights", "vote",
+]

@@ -1,0 +1,260 @@
+"""The label-transfer helper process (paper Sec. III-D, Fig. 1): keyframes in, semantic cloud out.
+
+    helper = FusionHelper(cfg, publish_path=run_dir / "semantic_cloud.ply")
+    for each keyframe:   helper.put(FusionInput.from_keyframe(kf, target))   # never blocks
+    helper.poll()        # statuses of the keyframes fused so far (non-blocking)
+    result = helper.close()   # all keyframes fused; result.fused / result.naive clouds
+
+Process: a `multiprocessing` *spawn* child (Taichi and torch are initialised inside it, on the
+CPU, with `threads` threads: the mapper keeps the rest of the machine), running a
+`SemanticCloud`.
+
+Input: an unbounded `multiprocessing.Queue`; `put` validates the record and calls
+`put_nowait`, which only appends to the queue's buffer (a feeder thread pickles and sends it),
+so the producer never waits for the helper and no keyframe is ever dropped. A helper that falls
+behind shows as a growing `pending` count (keyframes put but not yet fused) and costs memory,
+not keyframes.
+
+Publication: after every keyframe the child votes and height-gates the fused cloud and, when
+`publish_path` is set, writes it as PLY atomically (temporary file + rename: readers never see a
+half file); a small `FusionStatus` (counts, timings, class counts) goes back on an output queue.
+
+Shutdown: `close()` sends an end marker behind the last keyframe, waits for the child to fuse
+everything, receives the final naive and fused clouds and checks that every keyframe put was
+fused. If the child dies (exception, killed), the next `put`/`poll`/`close` raises
+`FusionHelperError` with its exit code and, when it raised, its traceback.
+"""
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import queue
+import sys
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .cloud import KeyframeFusionStats, SemanticCloud
+from .config import FusionConfig
+from .height_gate import HeightGateStats
+from .records import FusionInput, SemanticCloudPoints
+
+_END = None
+_POLL_S = 0.2
+
+
+class FusionHelperError(RuntimeError):
+    """The fusion helper process failed or was lost; the message says how."""
+
+
+@dataclass
+class FusionStatus:
+    """Sent after each fused keyframe."""
+
+    keyframes: int                  # fused so far
+    voxels: int                     # fused cloud
+    naive_voxels: int
+    class_counts: dict[int, int]    # published fused cloud, after the height gate
+    height_gate: HeightGateStats
+    last: KeyframeFusionStats       # the keyframe just fused (its update time in .seconds)
+    publish_seconds: float          # vote + height gate (+ PLY write) after it
+    grid_bytes: int                 # memory of both sparse grids
+
+
+@dataclass
+class FusionResult:
+    fused: SemanticCloudPoints
+    naive: SemanticCloudPoints
+    height_gate: HeightGateStats
+    history: list[KeyframeFusionStats]
+    publish_seconds: list[float]
+    grid_bytes: int
+    statuses: list[FusionStatus] = field(default_factory=list)  # filled by the parent
+
+    @property
+    def keyframes(self) -> int:
+        return len(self.history)
+
+    def keyframe_seconds(self) -> list[float]:
+        """Per-keyframe fusion time: update + publication."""
+        return [h.seconds + p for h, p in zip(self.history, self.publish_seconds)]
+
+
+def _helper_main(cfg: FusionConfig, in_q, out_q, publish_path: str | None, threads: int) -> None:
+    try:
+        os.environ["TI_CPU_MAX_NUM_THREADS"] = str(threads)
+        import torch
+
+        from kernels.runtime import ensure_taichi_for
+
+        torch.set_num_threads(threads)
+        ensure_taichi_for(torch.device("cpu"))
+        cloud = SemanticCloud(cfg, "cpu")
+        publish_times: list[float] = []
+        while True:
+            rec = in_q.get()
+            if rec is _END:
+                break
+            stats = cloud.update(rec.validate())
+            t0 = time.perf_counter()
+            fused, gate = cloud.fused_cloud()
+            if publish_path is not None:
+                fused.to_ply(publish_path)
+            publish_times.append(time.perf_counter() - t0)
+            out_q.put(("status", FusionStatus(cloud.keyframes, len(fused), cloud.naive.n, fused.class_counts(),
+                                              gate, stats, publish_times[-1], cloud.nbytes)))
+        fused, gate = cloud.fused_cloud()
+        if publish_path is not None:
+            fused.to_ply(publish_path)
+        out_q.put(("result", FusionResult(fused, cloud.naive_cloud(), gate, cloud.history, publish_times,
+                                          cloud.nbytes)))
+    except BaseException:
+        out_q.put(("error", traceback.format_exc()))
+        out_q.close()
+        out_q.join_thread()
+        sys.exit(1)
+
+
+class FusionHelper:
+    """Parent-side handle of the fusion helper process (see the module docstring)."""
+
+    def __init__(self, cfg: FusionConfig | None = None, publish_path: os.PathLike | str | None = None,
+                 threads: int = 1):
+        self.cfg = cfg or FusionConfig()
+        self.publish_path = None if publish_path is None else str(Path(publish_path))
+        ctx = mp.get_context("spawn")
+        self._in = ctx.Queue()       # unbounded: put_nowait never blocks or drops
+        self._out = ctx.Queue()
+        self._proc = ctx.Process(target=_helper_main, name="arborsplat-fusion",
+                                 args=(self.cfg, self._in, self._out, self.publish_path, int(threads)),
+                                 daemon=True)
+        self._proc.start()
+        self._sent = 0
+        self._statuses: list[FusionStatus] = []
+        self._new: list[FusionStatus] = []
+        self._error: str | None = None
+        self._result: FusionResult | None = None
+        self._closing = False
+        self._dead = False
+
+    # -- state ------------------------------------------------------------------------------
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid
+
+    @property
+    def sent(self) -> int:
+        return self._sent
+
+    @property
+    def fused(self) -> int:
+        """Keyframes the helper reported fused (as of the last poll)."""
+        return len(self._statuses)
+
+    @property
+    def pending(self) -> int:
+        """Keyframes put but not yet reported fused (as of the last poll)."""
+        return self._sent - self.fused
+
+    # -- producer side ------------------------------------------------------------------------
+    def put(self, rec: FusionInput) -> None:
+        """Queue one keyframe (validated here); never blocks. Raises FusionHelperError if the
+        helper has died or was closed."""
+        if self._dead:
+            self._raise_dead()
+        if self._closing:
+            raise FusionHelperError("fusion helper is closed: no more keyframes can be sent")
+        self._drain()
+        self._check_alive()
+        self._in.put_nowait(rec.validate())
+        self._sent += 1
+
+    def poll(self) -> list[FusionStatus]:
+        """Statuses received since the last poll (non-blocking); raises if the helper died."""
+        self._drain()
+        self._check_alive()
+        new, self._new = self._new, []
+        return new
+
+    def close(self, timeout_s: float | None = None) -> FusionResult:
+        """Fuse every queued keyframe, stop the helper, return the final clouds.
+
+        Raises FusionHelperError if the helper dies, does not finish within `timeout_s`, or
+        fused fewer keyframes than were put."""
+        if self._result is not None:
+            return self._result
+        if not self._closing:
+            self._drain()
+            self._check_alive()
+            self._in.put_nowait(_END)
+            self._closing = True
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while self._result is None:
+            if deadline is not None and time.monotonic() > deadline:
+                raise FusionHelperError(f"fusion helper did not finish within {timeout_s} s "
+                                        f"({self.fused} of {self._sent} keyframes fused)")
+            try:
+                self._handle(*self._out.get(timeout=_POLL_S))
+            except queue.Empty:
+                if not self._proc.is_alive():
+                    self._drain()  # anything it sent before exiting is in the pipe by now
+                    if self._result is None:
+                        self._raise_dead()
+            if self._error is not None:
+                self._raise_dead()
+        self._proc.join(timeout=30)
+        self._in.close()
+        self._out.close()
+        result = self._result
+        if result.keyframes != self._sent:
+            raise FusionHelperError(f"fusion helper fused {result.keyframes} of {self._sent} keyframes")
+        result.statuses = list(self._statuses)
+        return result
+
+    def terminate(self) -> None:
+        """Stop the helper without fusing what is queued (error paths only)."""
+        self._abandon_input()
+        if self._proc.is_alive():
+            self._proc.terminate()
+        self._proc.join(timeout=10)
+
+    # -- internals --------------------------------------------------------------------------
+    def _handle(self, kind: str, payload) -> None:
+        if kind == "status":
+            self._statuses.append(payload)
+            self._new.append(payload)
+        elif kind == "result":
+            self._result = payload
+        elif kind == "error":
+            self._error = payload
+        else:
+            raise FusionHelperError(f"unexpected message {kind!r} from the fusion helper")
+
+    def _drain(self) -> None:
+        while True:
+            try:
+                self._handle(*self._out.get_nowait())
+            except queue.Empty:
+                return
+
+    def _check_alive(self) -> None:
+        if self._error is not None or not self._proc.is_alive():
+            self._raise_dead()
+
+    def _abandon_input(self) -> None:
+        """The child reads no more: stop the input queue's feeder thread from waiting (at exit)
+        to flush records into a pipe nobody empties."""
+        self._closing = True
+        self._in.cancel_join_thread()
+
+    def _raise_dead(self) -> None:
+        self._dead = True
+        self._abandon_input()
+        self._proc.join(timeout=5)
+        code = self._proc.exitcode
+        msg = (f"fusion helper (pid {self._proc.pid}) died with exit code {code} after fusing "
+               f"{self.fused} of {self._sent} keyframes")
+        if self._error is not None:
+            msg += f"; its error:\n{self._error}"
+        raise FusionHelperError(msg)
