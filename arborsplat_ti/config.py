@@ -1,0 +1,69 @@
+"""The run configuration: one tree composed of the stage configs (configs/*.yaml, `--set a.b=v`).
+
+    cfg = load_run_config("configs/cpu.yaml", ["mapper.budget=2000", "species=apple"])
+
+Sections: `odometry` (OdometryConfig), `height_prior` (field overrides of the species' bands,
+`for_species`; the bands themselves live in configs/apple.yaml and configs/pear.yaml), `mapper`
+(MapperConfig), `fusion` (FusionConfig), and the run's own keys below. A config file may name
+others to start from with `include: [other.yaml, ...]` (paths relative to the file), applied in
+order before its own keys.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .configtree import ConfigError, load_yaml, parse_overrides, to_dict, update
+from .fusion.config import FusionConfig
+from .mapping.config import MapperConfig
+from .odometry import OdometryConfig
+from .segmentation import HeightPriorConfig, for_species
+
+
+@dataclass
+class RunConfig:
+    species: str | None = None              # None: the sequence's (sequence.yaml)
+    keyframe_translation_m: float = 1.0     # keyframe selector (paper: 1.0 m / 15 deg)
+    keyframe_rotation_deg: float = 15.0
+    segmenter: str = "precomputed"          # arborsplat_ti.segmentation.make_segmenter kind
+    fusion_threads: int = 1                 # threads of the fusion helper process
+    cloud_score_radius_m: float = 0.05      # footprint radius when scoring the semantic cloud
+    sample_views: int = 3                   # report rows per traversal
+    odometry: OdometryConfig = field(default_factory=OdometryConfig)
+    height_prior: dict = field(default_factory=dict)
+    mapper: MapperConfig = field(default_factory=MapperConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+
+    def height_prior_config(self, species: str) -> HeightPriorConfig:
+        """The species' bands with the config's overrides, at the mapper's label resolution; the
+        prior is off for the "no height prior" variant (raw labels supervise)."""
+        hp = for_species(species, enabled=self.mapper.height_prior, label_width=self.mapper.label_width,
+                         label_height=self.mapper.label_height)
+        return update(hp, self.height_prior, "height_prior.")
+
+    def to_json(self) -> str:
+        return json.dumps(to_dict(self), sort_keys=True)
+
+
+def _file_layers(path: Path, seen: tuple[Path, ...] = ()) -> list[dict]:
+    path = Path(path).resolve()
+    if path in seen:
+        raise ConfigError(f"{path}: include cycle")
+    data = load_yaml(path)
+    layers = []
+    includes = data.pop("include", []) or []
+    for inc in [includes] if isinstance(includes, str) else includes:
+        layers += _file_layers(path.parent / inc, seen + (path,))
+    return layers + [data]
+
+
+def load_run_config(path=None, overrides: list[str] | None = None) -> RunConfig:
+    """Defaults, then the file (and its includes), then `--set key=value` overrides."""
+    cfg = RunConfig()
+    layers = _file_layers(Path(path)) if path is not None else []
+    layers.append(parse_overrides(list(overrides or [])))
+    for data in layers:
+        cfg = update(cfg, data)
+    cfg.mapper.validate()
+    return cfg

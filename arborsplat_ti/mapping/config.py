@@ -1,0 +1,167 @@
+"""Mapper configuration: every value of the paper (Sec. III-B, III-C, IV-D) named and documented.
+
+Defaults are the CPU scale (2 cores, no GPU), chosen by measurement on generated pear and apple
+harvesting sequences (see `MapperConfig` field comments and the mapping README section); `paper()`
+returns the paper's full scale. Ablation switches (Table IV) are plain fields; `apply_variant`
+maps the variant names of tools/map.py onto them.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from ..classes import CLASS_NAMES
+
+
+@dataclass
+class MapperConfig:
+    # ---- Memory management (Sec. III-B, after AgriGS-SLAM) -----------------------------------
+    voxel_size_m: float = 0.1            # paper: fixed 0.1 m voxels for the active/dormant split
+    max_active: int = 400_000            # active cap; growth (seeding, densification) stops at it.
+                                         # Paper: 3.6e6 (a 24 GB RTX 4090); CPU: 4e5 keeps the
+                                         # per-step cost bounded on 2 cores
+    max_point_depth_m: float = 20.0      # keyframe points beyond this depth are not used (= far_m)
+    lidar_points: bool = True            # LiDAR returns in the camera's view join the keyframe's
+                                         # points (activation and seeding), sky returns discarded
+                                         # (paper Sec. IV-A); False: stereo points only
+
+    # ---- Rendering -----------------------------------------------------------------------------
+    render_width: int = 240              # colour render / photometric target resolution.
+    render_height: int = 150             # Paper: 960x600. CPU: 240x150 = the label resolution, so
+                                         # colour and semantics come out of one rasterizer pass
+    label_width: int = 240               # semantic supervision resolution (paper: 240x150)
+    label_height: int = 150
+    near_m: float = 0.01                 # near plane (ARCHITECTURE "Image formation")
+    far_m: float = 20.0                  # far plane. AgriGS-SLAM: 10 m; the generated orchards put
+                                         # 15-30 % of the non-sky pixels beyond 10 m (rows seen
+                                         # end-on), which would render black: measured PSNR bound
+                                         # 18 dB at 10 m, 23 dB at 20 m (with LiDAR points)
+    alpha_max: float = 0.99              # per-Gaussian alpha clamp (INRIA 3DGS, gsplat master)
+    eps2d: float = 0.3                   # 2D covariance dilation [px^2]
+    sh_degree: int = 0                   # colour SH degree 0..3 (0 = RGB only). The paper renders
+                                         # the semantic pass without SH; its colour degree is not
+                                         # stated. 0 at the CPU scale: each keyframe is optimized
+                                         # from one view only, so view dependence is unconstrained
+
+    # ---- Seeding (new Gaussians from the keyframe's stereo points) -----------------------------
+    seed_pixel_stride: int = 1           # one candidate point per stride x stride render pixels
+    init_opacity: float = 0.1            # AgriGS-SLAM: new Gaussians at opacity 0.1
+    seed_knn: int = 3                    # scale = mean distance to this many nearest neighbours
+    seed_scale_factor: float = 0.5       # initial std dev = factor x mean neighbour distance. 0.5:
+                                         # less bleed across silhouettes (sky, thin structures);
+                                         # 1.0 / 0.5 / 0.3 measured 0.670 / 0.682 / 0.684 mIoU, the
+                                         # last with holes in the ground (pear, keyframes 5-9)
+    seed_scale_min_m: float = 0.002      # clamp of the initial scale
+    seed_scale_max_m: float = 0.2
+    seed_semantics: str = "posterior"    # "posterior": log of the keyframe's target posterior at
+                                         # the seed's pixel (floored at 1e-2), then learned through
+                                         # L_sem; "zero": uniform start. Posterior measured +0.01
+                                         # mIoU and +1.3 dB (pear, keyframes 5-9, 30 steps). Without
+                                         # the semantic loss seeds always start at zero (no semantic
+                                         # field is learned, Table IV)
+
+    # ---- Optimization (Sec. III-B, eq. 4) -------------------------------------------------------
+    steps_per_keyframe: int = 40         # the "fixed N steps per keyframe" schedule (tests, CPU
+                                         # comparisons). The online schedule ("until next") runs
+                                         # until the next keyframe arrives; paper medians 9-15
+    lr_means: float = 1.6e-4             # INRIA 3DGS position lr, times spatial_lr_scale_m
+    spatial_lr_scale_m: float = 5.0      # scene scale for the position lr (one orchard alley view)
+    lr_log_scales: float = 5e-3
+    lr_quats: float = 1e-3
+    lr_opacity: float = 5e-2
+    lr_sh_dc: float = 1e-2               # 4x INRIA's 2.5e-3: ~30 steps per keyframe, not 30k
+                                         # iterations (+1.3 dB measured)
+    lr_sh_rest: float = 2.5e-3 / 20.0
+    lr_semantics: float = 0.1            # semantic logits (0.01 / 0.02 / 0.05 / 0.1 measured 0.60 /
+                                         # 0.63 / 0.65 / 0.67 mIoU)
+    lr_log_variance: float = 1e-2        # v_photo (and v_sem when learned)
+    adam_eps: float = 1e-15              # INRIA 3DGS
+    ssim_weight: float = 0.2             # L_c = 0.8 L1 + 0.2 (1 - SSIM) (AgriGS-SLAM)
+    ssim_window: int = 11                # Gaussian SSIM window (INRIA 3DGS)
+    ssim_sigma: float = 1.5
+    v_sem: float = -2.5                  # pinned semantic log-variance: weight 0.5 e^2.5 = 6.09
+    v_photo_init: float = 0.0            # learnable photometric log-variance, from 0
+    opacity_eps: float = 1e-3            # eq. 2: softmax(S / max(A, eps))
+    sky_alpha: float = 0.1               # evaluation: rendered opacity below this -> sky (Sec. IV-B)
+
+    # ---- Refinement (Sec. III-C) ---------------------------------------------------------------
+    budget: int = 4000                   # B new Gaussians per refinement. Paper: 75k
+    densify_grad_threshold: float = 2e-4 # mean NDC-space gradient norm of a candidate (INRIA 3DGS)
+    split_scale_m: float = 0.03          # candidates larger than this are split, smaller cloned
+    split_factor: float = 1.6            # split children shrink by this factor (INRIA 3DGS)
+    prune_min_opacity: float = 0.005     # transparent: opacity below this (INRIA 3DGS)
+    prune_max_scale_m: float = 0.5       # oversized in the world: largest std dev above this
+    prune_max_screen_frac: float = 0.25  # oversized on screen: radius above this share of the width
+    class_caps: dict[str, float] = field(default_factory=dict)    # kappa_c in [0, 1] by class name
+    class_floors: dict[str, float] = field(default_factory=dict)  # phi_c >= 0 by class name
+
+    # ---- Ablation switches (Table IV) ----------------------------------------------------------
+    height_prior: bool = True            # False: raw segmenter labels (with sky) supervise
+    opacity_norm: bool = True            # False: softmax(S) instead of softmax(S / max(A, eps))
+    learn_v_sem: bool = False            # True: v_sem learnable from 0 like v_photo
+    semantic_loss: bool = True           # False: no L_sem (segmentation still runs, logits frozen)
+    semantics: bool = True               # False: Ours-NS (no segmentation, no semantic field)
+
+    seed: int = 0                        # torch seed (split sampling); same seed -> same map
+
+    @staticmethod
+    def paper() -> "MapperConfig":
+        """The paper's full scale (Sec. IV-D): 960x600 colour, B = 75k, 3.6 M active Gaussians,
+        AgriGS-SLAM's 10 m far plane."""
+        return MapperConfig(render_width=960, render_height=600, budget=75_000, max_active=3_600_000,
+                            far_m=10.0, max_point_depth_m=10.0)
+
+    def class_ids(self, table: dict[str, float], what: str) -> dict[int, float]:
+        """{"trunk": 0.25} -> {3: 0.25}; unknown names raise ValueError."""
+        out = {}
+        for name, value in table.items():
+            if name not in CLASS_NAMES:
+                raise ValueError(f"{what}: unknown class {name!r} (classes: {list(CLASS_NAMES)})")
+            out[CLASS_NAMES.index(name)] = float(value)
+        return out
+
+    def validate(self) -> "MapperConfig":
+        if abs(self.render_width / self.render_height - self.label_width / self.label_height) > 0.02:
+            raise ValueError("render and label resolutions must have the same aspect")
+        if not 0 <= self.sh_degree <= 3:
+            raise ValueError(f"sh_degree must be 0..3, got {self.sh_degree}")
+        if self.seed_semantics not in ("zero", "posterior"):
+            raise ValueError(f"seed_semantics must be 'zero' or 'posterior', got {self.seed_semantics!r}")
+        if not 0 < self.init_opacity < 1:
+            raise ValueError(f"init_opacity must be in (0, 1), got {self.init_opacity}")
+        if self.budget < 0 or self.max_active <= 0 or self.steps_per_keyframe < 1:
+            raise ValueError("budget must be >= 0, max_active > 0 and steps_per_keyframe >= 1")
+        for c, k in self.class_ids(self.class_caps, "class_caps").items():
+            if not 0.0 <= k <= 1.0:
+                raise ValueError(f"class_caps[{CLASS_NAMES[c]}] must be in [0, 1], got {k}")
+        for c, f in self.class_ids(self.class_floors, "class_floors").items():
+            if f < 0:
+                raise ValueError(f"class_floors[{CLASS_NAMES[c]}] must be >= 0, got {f}")
+        return self
+
+    @property
+    def single_pass(self) -> bool:
+        """Colour and semantics share one render (the render and label resolutions agree)."""
+        return (self.render_width, self.render_height) == (self.label_width, self.label_height)
+
+
+# Table IV rows and Sec. IV-C class-budget runs, by the names tools/map.py accepts.
+FLOOR_SHARES = {"ground": 0.17, "canopy": 0.35, "trunk": 0.25, "trellis": 0.17, "fruit": 0.06}
+VARIANTS: dict[str, dict] = {
+    "full": {},                                          # ArborSplat's main configuration
+    "no-height-prior": {"height_prior": False},
+    "no-opacity-norm": {"opacity_norm": False},
+    "learned-vsem": {"learn_v_sem": True},
+    "no-sem-loss": {"semantic_loss": False},
+    "ns": {"semantics": False},                          # Ours-NS
+    "ground-cap": {"class_caps": {"ground": 0.15}},      # at the full budget: 15 % ground cap
+    "sky-cap": {"class_caps": {"sky": 0.02}},            # reduced budgets: 2 % sky cap ...
+    "floors": {"class_caps": {"sky": 0.02}, "class_floors": dict(FLOOR_SHARES)},  # ... with floors
+}
+
+
+def apply_variant(cfg: MapperConfig, name: str) -> MapperConfig:
+    """The config of a named variant (unknown names raise ValueError listing the known ones)."""
+    if name not in VARIANTS:
+        raise ValueError(f"unknown variant {name!r}; known: {sorted(VARIANTS)}")
+    return dataclasses.replace(cfg, **VARIANTS[name]).validate()

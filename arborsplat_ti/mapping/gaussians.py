@@ -1,0 +1,378 @@
+"""The Gaussian store: an active set on the device, optimized, and a dormant set in host memory.
+
+Parameters are stored pre-activation (ARCHITECTURE): means (N, 3) [m], log_scales (N, 3),
+quats (N, 4) wxyz unnormalized, opacity_logits (N,), sh_dc (N, 3), sh_rest (N, K, 3) with
+K = (d+1)^2 - 1 for SH degree d, sem_logits (N, C) with C = 6.
+
+Active/dormant split (paper Sec. III-B, after AgriGS-SLAM, fixed 0.1 m voxels): after each keyframe
+arrives, `activate(points_world)` keeps active only the Gaussians whose mean shares a voxel with the
+keyframe's stereo points; the others go dormant, and dormant ones in those voxels come back.
+Voxel keys and the membership test are Taichi kernels (kernels/voxel_hash.py).
+
+Nothing is lost, duplicated or altered by a move: each Gaussian carries a persistent id, its
+parameters and its two Adam moments (exp_avg, exp_avg_sq) travel with it bit for bit, and the
+Adam step counter stays with the optimizer: torch's Adam keeps one counter per parameter tensor,
+not per row, so a Gaussian that comes back resumes its moments under the running counter (as
+rows added by 3DGS densification join with zero moments under it).
+
+The dormant set is a list of blocks, one per deactivation, each with the voxel-index bounding box of
+its means. A keyframe tests only blocks whose box meets its own; a block with returning rows is
+rewritten without them, others are not touched. So a swap costs memory and time in proportion to
+what moves and what is near, and dormant size is bounded by host memory alone (no whole-set copies).
+
+The optimizer is torch's Adam with one parameter group per field. `step(visible)` leaves the rows
+of Gaussians not visible in the current render unchanged (values and moments): gradients of hidden
+rows are zero, and Adam's momentum would otherwise still move them, so this is what makes the
+semantic logits change only while their Gaussian is active and visible (paper Sec. III-B).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from kernels.voxel_hash import VoxelTable, voxel_keys
+
+from ..classes import NUM_CLASSES
+from .sh import num_rest
+
+FIELDS = ("means", "log_scales", "quats", "opacity_logits", "sh_dc", "sh_rest", "sem_logits")
+
+
+def row_shapes(sh_degree: int, num_classes: int = NUM_CLASSES) -> dict[str, tuple[int, ...]]:
+    """Per-Gaussian shape of each field."""
+    return {"means": (3,), "log_scales": (3,), "quats": (4,), "opacity_logits": (), "sh_dc": (3,),
+            "sh_rest": (num_rest(sh_degree), 3), "sem_logits": (num_classes,)}
+
+
+@dataclass
+class Rows:
+    """A set of Gaussians: fields, Adam moments of the trainable fields, persistent ids."""
+
+    fields: dict[str, torch.Tensor]
+    exp_avg: dict[str, torch.Tensor]
+    exp_avg_sq: dict[str, torch.Tensor]
+    ids: torch.Tensor                      # (n,) int64
+
+    def __len__(self) -> int:
+        return int(self.ids.shape[0])
+
+    def select(self, index: torch.Tensor) -> "Rows":
+        """Rows at a bool mask or an index tensor."""
+        return Rows({k: v[index] for k, v in self.fields.items()},
+                    {k: v[index] for k, v in self.exp_avg.items()},
+                    {k: v[index] for k, v in self.exp_avg_sq.items()}, self.ids[index])
+
+    def to(self, device) -> "Rows":
+        return Rows({k: v.to(device) for k, v in self.fields.items()},
+                    {k: v.to(device) for k, v in self.exp_avg.items()},
+                    {k: v.to(device) for k, v in self.exp_avg_sq.items()}, self.ids.to(device))
+
+    @staticmethod
+    def cat(parts: list["Rows"]) -> "Rows":
+        first = parts[0]
+        return Rows({k: torch.cat([p.fields[k] for p in parts]) for k in first.fields},
+                    {k: torch.cat([p.exp_avg[k] for p in parts]) for k in first.exp_avg},
+                    {k: torch.cat([p.exp_avg_sq[k] for p in parts]) for k in first.exp_avg_sq},
+                    torch.cat([p.ids for p in parts]))
+
+
+@dataclass
+class DormantBlock:
+    """Host-memory Gaussians moved out together, with their voxel keys and voxel-index box."""
+
+    rows: Rows
+    keys: torch.Tensor                     # (n,) int64 voxel keys of the means (fixed while dormant)
+    lo: np.ndarray                         # (3,) int64 smallest voxel index of any mean
+    hi: np.ndarray                         # (3,) int64 largest
+
+
+@dataclass
+class SwapStats:
+    kept: int = 0            # active Gaussians that stay active
+    deactivated: int = 0     # active -> dormant
+    reactivated: int = 0     # dormant -> active
+    blocks_tested: int = 0   # dormant blocks whose box met the keyframe's
+
+
+@dataclass
+class GaussianStore:
+    device: torch.device
+    sh_degree: int = 0
+    num_classes: int = NUM_CLASSES
+    lrs: dict[str, float] = field(default_factory=dict)  # trainable fields -> Adam lr
+    adam_eps: float = 1e-15
+    voxel_size_m: float = 0.1
+    max_active: int = 3_600_000
+
+    def __post_init__(self):
+        self.device = torch.device(self.device)
+        self.shapes = row_shapes(self.sh_degree, self.num_classes)
+        unknown = set(self.lrs) - set(FIELDS)
+        if unknown:
+            raise ValueError(f"learning rates for unknown fields {sorted(unknown)}")
+        # Fields with zero columns (sh_rest at degree 0) are not optimized.
+        self.trainable = tuple(n for n in FIELDS if n in self.lrs and int(np.prod(self.shapes[n])) > 0)
+        empty = self._empty_rows(self.device)
+        self.active: dict[str, torch.Tensor] = {}
+        self.active_ids = empty.ids
+        self._groups: dict[str, dict] = {}
+        groups = []
+        for name in FIELDS:
+            data = empty.fields[name]
+            if name in self.trainable:
+                data = torch.nn.Parameter(data)
+                groups.append({"params": [data], "lr": float(self.lrs[name]), "name": name})
+            self.active[name] = data
+        self.optimizer = torch.optim.Adam(groups, lr=0.0, eps=self.adam_eps) if groups else None
+        if self.optimizer is not None:
+            for g in self.optimizer.param_groups:
+                self._groups[g["name"]] = g
+                p = g["params"][0]
+                self.optimizer.state[p] = {"step": torch.tensor(0.0), "exp_avg": torch.zeros_like(p),
+                                           "exp_avg_sq": torch.zeros_like(p)}
+        self.blocks: list[DormantBlock] = []
+        self.next_id = 0
+
+    # ------------------------------------------------------------------------------------------
+    # Sizes
+    # ------------------------------------------------------------------------------------------
+    @property
+    def n_active(self) -> int:
+        return int(self.active_ids.shape[0])
+
+    @property
+    def n_dormant(self) -> int:
+        return sum(len(b.rows) for b in self.blocks)
+
+    def __len__(self) -> int:
+        return self.n_active + self.n_dormant
+
+    def room(self) -> int:
+        """How many Gaussians may still be added before the active cap."""
+        return max(0, self.max_active - self.n_active)
+
+    # ------------------------------------------------------------------------------------------
+    # Row sets
+    # ------------------------------------------------------------------------------------------
+    def _empty_rows(self, device) -> Rows:
+        fields = {n: torch.zeros((0, *self.shapes[n]), dtype=torch.float32, device=device) for n in FIELDS}
+        return Rows(fields, {n: fields[n].clone() for n in self.trainable},
+                    {n: fields[n].clone() for n in self.trainable},
+                    torch.zeros((0,), dtype=torch.int64, device=device))
+
+    def active_rows(self) -> Rows:
+        """The active set (detached views of the parameters and moments)."""
+        st = self.optimizer.state if self.optimizer is not None else {}
+        fields = {n: self.active[n].detach() for n in FIELDS}
+        return Rows(fields, {n: st[self.active[n]]["exp_avg"] for n in self.trainable},
+                    {n: st[self.active[n]]["exp_avg_sq"] for n in self.trainable}, self.active_ids)
+
+    def dormant_rows(self) -> Rows:
+        """The dormant set concatenated (a copy; for saving and rendering)."""
+        if not self.blocks:
+            return self._empty_rows("cpu")
+        return Rows.cat([b.rows for b in self.blocks])
+
+    def all_rows(self) -> Rows:
+        """Every Gaussian on the host: active first, then dormant (a copy)."""
+        return Rows.cat([self.active_rows().to("cpu"), self.dormant_rows()])
+
+    def set_active(self, rows: Rows) -> None:
+        """Replace the active set (parameters, moments and ids) by `rows` (moved to the device)."""
+        rows = rows.to(self.device)
+        for name in FIELDS:
+            data = rows.fields[name].contiguous()
+            if name in self.trainable:
+                old = self.active[name]
+                step = self.optimizer.state.pop(old)["step"]
+                p = torch.nn.Parameter(data)
+                self._groups[name]["params"][0] = p
+                self.optimizer.state[p] = {"step": step, "exp_avg": rows.exp_avg[name].contiguous(),
+                                           "exp_avg_sq": rows.exp_avg_sq[name].contiguous()}
+                data = p
+            self.active[name] = data
+        self.active_ids = rows.ids.contiguous()
+
+    def _push_dormant(self, rows: Rows, keys: torch.Tensor) -> None:
+        if len(rows):
+            self.blocks.append(self._block(rows, keys))
+
+    def add(self, fields: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Append new Gaussians to the active set with zero moments; returns their ids.
+
+        Raises if that would exceed the active cap (callers size additions with `room()`)."""
+        n = fields["means"].shape[0]
+        if n > self.room():
+            raise ValueError(f"adding {n} Gaussians would exceed the active cap {self.max_active} "
+                             f"({self.n_active} active)")
+        missing = set(FIELDS) - set(fields)
+        if missing:
+            raise ValueError(f"new Gaussians lack fields {sorted(missing)}")
+        for name in FIELDS:
+            if tuple(fields[name].shape) != (n, *self.shapes[name]):
+                raise ValueError(f"{name} must be {(n, *self.shapes[name])}, got {tuple(fields[name].shape)}")
+        ids = torch.arange(self.next_id, self.next_id + n, dtype=torch.int64, device=self.device)
+        self.next_id += n
+        f = {k: v.to(self.device, torch.float32) for k, v in fields.items() if k in FIELDS}
+        new = Rows(f, {k: torch.zeros_like(f[k]) for k in self.trainable},
+                   {k: torch.zeros_like(f[k]) for k in self.trainable}, ids)
+        self.set_active(Rows.cat([self.active_rows(), new]))
+        return ids
+
+    def keep_active(self, keep: torch.Tensor) -> None:
+        """Drop active Gaussians where `keep` (n_active,) is False (pruning)."""
+        self.set_active(self.active_rows().select(keep))
+
+    def replace_active_rows(self, index: torch.Tensor, fields: dict[str, torch.Tensor]) -> None:
+        """Overwrite some fields of active rows `index` in place and zero their moments (split)."""
+        rows = self.active_rows()
+        for name, values in fields.items():
+            rows.fields[name] = rows.fields[name].clone()
+            rows.fields[name][index] = values.to(rows.fields[name])
+        for name in self.trainable:
+            rows.exp_avg[name] = rows.exp_avg[name].clone()
+            rows.exp_avg[name][index] = 0
+            rows.exp_avg_sq[name] = rows.exp_avg_sq[name].clone()
+            rows.exp_avg_sq[name][index] = 0
+        self.set_active(rows)
+
+    # ------------------------------------------------------------------------------------------
+    # Active / dormant swap
+    # ------------------------------------------------------------------------------------------
+    def activate(self, points_world: torch.Tensor) -> SwapStats:
+        """Keep active exactly the Gaussians sharing a voxel with `points_world` (M, 3).
+
+        Active ones outside those voxels go dormant (one new host block), dormant ones inside come
+        back (appended to the active set, in block order). The active cap does not limit this:
+        it bounds growth (seeding and densification), as in the paper ("adds up to B while fewer
+        than 3.6 M are active")."""
+        vs = self.voxel_size_m
+        pts = points_world.to(self.device, torch.float32)
+        stats = SwapStats()
+        pkeys = torch.unique(voxel_keys(pts, vs)) if pts.shape[0] else torch.zeros(0, dtype=torch.int64, device=self.device)
+        table = VoxelTable(pkeys)
+        rows = self.active_rows()
+        akeys = voxel_keys(rows.fields["means"], vs)
+        keep = table.contains(akeys)
+        stats.kept = int(keep.sum())
+        stats.deactivated = self.n_active - stats.kept
+        returning: list[Rows] = []
+        if pts.shape[0] and self.blocks:
+            pvox = torch.floor(pts.double() / vs).to(torch.int64)
+            plo, phi = pvox.min(0).values.cpu().numpy(), pvox.max(0).values.cpu().numpy()
+            blocks = []
+            for b in self.blocks:
+                if (b.hi >= plo).all() and (b.lo <= phi).all():
+                    stats.blocks_tested += 1
+                    back = table.contains(b.keys)
+                    if back.any():
+                        returning.append(b.rows.select(back))
+                        stay = ~back
+                        if stay.any():
+                            b = self._block(b.rows.select(stay), b.keys[stay])
+                        else:
+                            continue
+                blocks.append(b)
+            self.blocks = blocks
+        stats.reactivated = sum(len(r) for r in returning)
+        leaving = rows.select(~keep).to("cpu")
+        leaving_keys = akeys[~keep].cpu()
+        self.set_active(Rows.cat([rows.select(keep)] + [r.to(self.device) for r in returning]))
+        self._push_dormant(leaving, leaving_keys)
+        return stats
+
+    def _block(self, rows: Rows, keys: torch.Tensor) -> DormantBlock:
+        vox = torch.floor(rows.fields["means"].double() / self.voxel_size_m).to(torch.int64)
+        return DormantBlock(rows, keys, vox.min(0).values.numpy(), vox.max(0).values.numpy())
+
+    # ------------------------------------------------------------------------------------------
+    # Optimization
+    # ------------------------------------------------------------------------------------------
+    def zero_grad(self) -> None:
+        if self.optimizer is not None:
+            self.optimizer.zero_grad(set_to_none=True)
+
+    def step(self, visible: torch.Tensor) -> None:
+        """One Adam step on the active set, leaving rows with visible == False untouched."""
+        if self.optimizer is None or self.n_active == 0:
+            return
+        hidden = torch.nonzero(~visible).squeeze(1)
+        saved = {}
+        if hidden.numel():
+            for name in self.trainable:
+                p = self.active[name]
+                st = self.optimizer.state[p]
+                saved[name] = (p.data[hidden].clone(), st["exp_avg"][hidden].clone(),
+                               st["exp_avg_sq"][hidden].clone())
+        self.optimizer.step()
+        for name, (val, m, v) in saved.items():
+            p = self.active[name]
+            st = self.optimizer.state[p]
+            p.data[hidden] = val
+            st["exp_avg"][hidden] = m
+            st["exp_avg_sq"][hidden] = v
+
+    def adam_steps(self) -> dict[str, int]:
+        """Adam's step counter of each trainable field."""
+        return {n: int(self.optimizer.state[self.active[n]]["step"]) for n in self.trainable}
+
+    # ------------------------------------------------------------------------------------------
+    # Checkpoint state
+    # ------------------------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """Everything needed to continue: both sets, moments, ids, step counters (host tensors)."""
+        return {
+            "sh_degree": self.sh_degree, "num_classes": self.num_classes,
+            "trainable": list(self.trainable), "next_id": self.next_id,
+            "active": _rows_to_dict(self.active_rows().to("cpu")),
+            "steps": {n: self.optimizer.state[self.active[n]]["step"].clone() for n in self.trainable},
+            "blocks": [{"rows": _rows_to_dict(b.rows), "keys": b.keys, "lo": torch.from_numpy(b.lo),
+                        "hi": torch.from_numpy(b.hi)} for b in self.blocks],
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        if (state["sh_degree"], state["num_classes"], tuple(state["trainable"])) != (
+                self.sh_degree, self.num_classes, self.trainable):
+            raise ValueError("checkpoint store layout (SH degree, classes, trainable fields) differs "
+                             "from this configuration")
+        self.set_active(_rows_from_dict(state["active"]))
+        for n in self.trainable:
+            self.optimizer.state[self.active[n]]["step"] = state["steps"][n].clone()
+        self.blocks = [DormantBlock(_rows_from_dict(b["rows"]), b["keys"], b["lo"].numpy(), b["hi"].numpy())
+                       for b in state["blocks"]]
+        self.next_id = int(state["next_id"])
+
+    def load_rows(self, rows: Rows) -> None:
+        """Make `rows` (e.g. read from a map PLY) the dormant set of an empty store, ids renumbered
+        0..n-1; moments not stored in `rows` start at zero."""
+        if len(self):
+            raise ValueError("load_rows needs an empty store")
+        n = len(rows)
+        f = {k: rows.fields[k].to("cpu", torch.float32) for k in FIELDS}
+        full = Rows(f, {k: rows.exp_avg.get(k, torch.zeros_like(f[k])) for k in self.trainable},
+                    {k: rows.exp_avg_sq.get(k, torch.zeros_like(f[k])) for k in self.trainable},
+                    torch.arange(n, dtype=torch.int64))
+        self.next_id = n
+        self._push_dormant(full, voxel_keys(f["means"], self.voxel_size_m).cpu())
+
+    # ------------------------------------------------------------------------------------------
+    # Memory accounting
+    # ------------------------------------------------------------------------------------------
+    def bytes_per_gaussian(self, densify_bytes: int = 0) -> dict[str, int]:
+        """Bytes one Gaussian costs: active = parameters + gradients + two Adam moments + id +
+        densification accumulators (`densify_bytes`, from the refiner); dormant = parameters +
+        two moments + id + voxel key."""
+        params = 4 * sum(int(np.prod(self.shapes[n])) for n in FIELDS)
+        trained = 4 * sum(int(np.prod(self.shapes[n])) for n in self.trainable)
+        return {"active": params + trained + 2 * trained + 8 + densify_bytes,
+                "dormant": params + 2 * trained + 8 + 8}
+
+
+def _rows_to_dict(rows: Rows) -> dict:
+    return {"fields": rows.fields, "exp_avg": rows.exp_avg, "exp_avg_sq": rows.exp_avg_sq, "ids": rows.ids}
+
+
+def _rows_from_dict(d: dict) -> Rows:
+    return Rows(dict(d["fields"]), dict(d["exp_avg"]), dict(d["exp_avg_sq"]), d["ids"])

@@ -1,0 +1,89 @@
+"""Mapping losses (paper Sec. III-B): photometric L1 + SSIM, opacity-normalized semantic
+cross-entropy (eqs. 2-3), and homoscedastic loss balancing with a pinned semantic weight (eq. 4)."""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from ..classes import IGNORE
+
+
+def gaussian_window(size: int = 11, sigma: float = 1.5) -> torch.Tensor:
+    """(size, size) normalized Gaussian window (INRIA 3DGS `create_window`)."""
+    x = torch.arange(size, dtype=torch.float32) - (size // 2)
+    g = torch.exp(-(x ** 2) / (2.0 * sigma ** 2))
+    g = g / g.sum()
+    return g[:, None] @ g[None, :]
+
+
+def ssim(img: torch.Tensor, ref: torch.Tensor, window: torch.Tensor) -> torch.Tensor:
+    """Mean SSIM of two (H, W, 3) images with a Gaussian window, zero padding (INRIA 3DGS)."""
+    c = img.shape[-1]
+    x = img.permute(2, 0, 1)[None]
+    y = ref.permute(2, 0, 1)[None]
+    w = window.to(img)[None, None].expand(c, 1, *window.shape).contiguous()
+    pad = window.shape[-1] // 2
+    mu_x = F.conv2d(x, w, padding=pad, groups=c)
+    mu_y = F.conv2d(y, w, padding=pad, groups=c)
+    sxx = F.conv2d(x * x, w, padding=pad, groups=c) - mu_x ** 2
+    syy = F.conv2d(y * y, w, padding=pad, groups=c) - mu_y ** 2
+    sxy = F.conv2d(x * y, w, padding=pad, groups=c) - mu_x * mu_y
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    s = ((2 * mu_x * mu_y + c1) * (2 * sxy + c2)) / ((mu_x ** 2 + mu_y ** 2 + c1) * (sxx + syy + c2))
+    return s.mean()
+
+
+def photometric_loss(render: torch.Tensor, target: torch.Tensor, window: torch.Tensor,
+                     ssim_weight: float = 0.2) -> torch.Tensor:
+    """L_c = (1 - w) L1 + w (1 - SSIM), w = 0.2 (AgriGS-SLAM)."""
+    l1 = (render - target).abs().mean()
+    return (1.0 - ssim_weight) * l1 + ssim_weight * (1.0 - ssim(render, target, window))
+
+
+def normalized_logits(S: torch.Tensor, A: torch.Tensor, opacity_norm: bool = True,
+                      eps: float = 1e-3) -> torch.Tensor:
+    """Eq. 2's softmax argument: S / max(A, eps) (or S itself without opacity normalization).
+
+    S: (H, W, C) composited logits, A: (H, W) accumulated opacity."""
+    if not opacity_norm:
+        return S
+    return S / torch.clamp_min(A, eps)[..., None]
+
+
+def semantic_loss(S: torch.Tensor, A: torch.Tensor, labels: torch.Tensor, opacity_norm: bool = True,
+                  eps: float = 1e-3) -> torch.Tensor:
+    """Eq. 3 with uniform class weights: mean cross-entropy of softmax(S / max(A, eps)) over the
+    pixels whose label is not IGNORE. labels: (H, W) int64. Zero (with a graph) if none is."""
+    z = normalized_logits(S, A, opacity_norm, eps).reshape(-1, S.shape[-1])
+    y = labels.reshape(-1)
+    if not bool((y != IGNORE).any()):
+        return z.sum() * 0.0
+    return F.cross_entropy(z, y, ignore_index=IGNORE)
+
+
+class LossBalancer(torch.nn.Module):
+    """Eq. 4: L = sum_k [0.5 exp(-v_k) L_k + 0.5 v_k].
+
+    v_photo is learnable from `v_photo_init` (0). v_sem is pinned at `v_sem` (-2.5, weight
+    0.5 e^2.5 = 6.09; its 0.5 v term is a constant) unless `learn_v_sem`, when it is learnable
+    from 0 like v_photo (the "learned v_sem" ablation)."""
+
+    def __init__(self, v_photo_init: float = 0.0, v_sem: float = -2.5, learn_v_sem: bool = False):
+        super().__init__()
+        self.v_photo = torch.nn.Parameter(torch.tensor(float(v_photo_init)))
+        self.learn_v_sem = learn_v_sem
+        if learn_v_sem:
+            self.v_sem = torch.nn.Parameter(torch.tensor(0.0))
+        else:
+            self.register_buffer("v_sem", torch.tensor(float(v_sem)))
+
+    def forward(self, l_photo: torch.Tensor, l_sem: torch.Tensor | None) -> torch.Tensor:
+        total = 0.5 * torch.exp(-self.v_photo) * l_photo + 0.5 * self.v_photo
+        if l_sem is not None:
+            total = total + 0.5 * torch.exp(-self.v_sem) * l_sem + 0.5 * self.v_sem
+        return total
+
+    def weights(self) -> dict[str, float]:
+        """The current weights 0.5 exp(-v_k)."""
+        return {"photo": float(0.5 * torch.exp(-self.v_photo.detach())),
+                "sem": float(0.5 * torch.exp(-self.v_sem.detach()))}

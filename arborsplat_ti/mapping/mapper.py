@@ -1,0 +1,193 @@
+"""The semantic Gaussian mapper: one call per keyframe, Fig. 1 steps 5-7 and the refinement.
+
+    mapper = Mapper(cfg, device)
+    result = mapper.process_keyframe(view)                         # fixed N steps
+    result = mapper.process_keyframe(view, should_stop=arrived)    # until the next keyframe
+
+Every step renders the active set from the keyframe with kernels.rasterize: colour from SH (degree
+0 = RGB), semantic logits as extra channels. When the render and label resolutions agree (the CPU
+default) one pass yields both; otherwise the class field is a second pass at the label resolution
+over the same positions, covariances and opacities, without SH (paper Sec. III-B). The semantic
+logits are not an input of the colour output, so L_c never reaches them; L_sem reaches them and,
+through S and A, the geometry. Rows not visible in the step's render are left untouched by the
+optimizer step (GaussianStore.step), so logits change only while active and visible.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import torch
+
+from kernels.rasterize import rasterize
+
+from ..classes import SKY
+from .config import MapperConfig
+from .gaussians import GaussianStore, SwapStats
+from .losses import LossBalancer, gaussian_window, photometric_loss, semantic_loss
+from .refinement import DensifyStats, RefineStats, refine
+from .seeding import seed_gaussians
+from .sh import eval_colors
+from .views import KeyframeView
+
+
+@dataclass
+class KeyframeResult:
+    stamp_ns: int
+    steps: int
+    swap: SwapStats
+    seeded: int
+    refine: RefineStats
+    loss_first: dict[str, float]
+    loss_last: dict[str, float]
+    psnr_db: float                      # training view right after its last step
+    labels: np.ndarray | None           # (h, w) uint8 rendered labels right after the last step
+    n_active_peak: int                  # most active Gaussians during this keyframe (after seeding or refinement)
+    n_active: int                       # after refinement
+    n_dormant: int
+    weights: dict[str, float]           # loss weights 0.5 exp(-v_k) after the keyframe
+    seconds: dict[str, float] = field(default_factory=dict)  # activate, seed, optimize, evaluate, refine
+
+
+def store_lrs(cfg: MapperConfig) -> dict[str, float]:
+    """Adam learning rate of each trainable field (semantic logits only when they are learned)."""
+    lrs = {"means": cfg.lr_means * cfg.spatial_lr_scale_m, "log_scales": cfg.lr_log_scales,
+           "quats": cfg.lr_quats, "opacity_logits": cfg.lr_opacity, "sh_dc": cfg.lr_sh_dc,
+           "sh_rest": cfg.lr_sh_rest}
+    if cfg.semantics and cfg.semantic_loss:
+        lrs["sem_logits"] = cfg.lr_semantics
+    return lrs
+
+
+def psnr_db(render: torch.Tensor, target: torch.Tensor) -> float:
+    mse = float(((render.clamp(0, 1) - target) ** 2).mean())
+    return 10.0 * math.log10(1.0 / max(mse, 1e-12))
+
+
+class Mapper:
+    def __init__(self, cfg: MapperConfig, device: torch.device | str = "cpu"):
+        self.cfg = cfg.validate()
+        self.device = torch.device(device)
+        self.store = GaussianStore(self.device, cfg.sh_degree, lrs=store_lrs(cfg), adam_eps=cfg.adam_eps,
+                                   voxel_size_m=cfg.voxel_size_m, max_active=cfg.max_active)
+        self.balancer = LossBalancer(cfg.v_photo_init, cfg.v_sem, cfg.learn_v_sem)
+        self.balancer_opt = torch.optim.Adam(self.balancer.parameters(), lr=cfg.lr_log_variance)
+        self.window = gaussian_window(cfg.ssim_window, cfg.ssim_sigma).to(self.device)
+        self.generator = torch.Generator().manual_seed(cfg.seed)
+        self.caps = cfg.class_ids(cfg.class_caps, "class_caps")
+        self.floors = cfg.class_ids(cfg.class_floors, "class_floors")
+        self.keyframes_done = 0
+
+    # ------------------------------------------------------------------------------------------
+    def process_keyframe(self, view: KeyframeView,
+                         should_stop: Callable[[], bool] | None = None) -> KeyframeResult:
+        """Map one keyframe: `should_stop` None = the fixed schedule (cfg.steps_per_keyframe steps),
+        else optimize until it returns True (checked after each step; at least one step)."""
+        t = {}
+        t0 = time.perf_counter()
+        swap = self.store.activate(view.points_world)                 # 5-6. active/dormant swap by 0.1 m voxels
+        t["activate"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        seeded = seed_gaussians(self.store, view, self.cfg)           # new Gaussians in voxels no active one holds
+        t["seed"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        peak = self.store.n_active
+        stats = DensifyStats.zeros(peak, self.device)
+        first, last, steps = None, None, 0
+        while True:                                                   # 7. optimize until next / N steps
+            last = self.optimize_step(view, stats)
+            first = first or last
+            steps += 1
+            if (steps >= self.cfg.steps_per_keyframe) if should_stop is None else should_stop():
+                break
+        t["optimize"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        psnr, labels = self.evaluate(view)                            # training view right after its last step
+        t["evaluate"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        refined = self.refine(view, stats)                            # class-budgeted densification + pruning
+        t["refine"] = time.perf_counter() - t0
+        self.keyframes_done += 1
+        peak = max(peak, self.store.n_active)
+        return KeyframeResult(view.stamp_ns, steps, swap, seeded, refined, first, last, psnr, labels, peak,
+                              self.store.n_active, self.store.n_dormant, self.balancer.weights(), t)
+
+    # ------------------------------------------------------------------------------------------
+    def render(self, view: KeyframeView):
+        """Render the active set from the keyframe: (colour pass, semantic pass or None).
+
+        The semantic pass is the colour pass itself when the resolutions agree."""
+        cfg, a = self.cfg, self.store.active
+        means, quats = a["means"], a["quats"]
+        scales = torch.exp(a["log_scales"])
+        opac = torch.sigmoid(a["opacity_logits"])
+        colors = eval_colors(a["sh_dc"], a["sh_rest"], means, view.cam_center)
+        logits = a["sem_logits"] if cfg.semantics else None
+        common = dict(near=cfg.near_m, far=cfg.far_m, alpha_max=cfg.alpha_max, eps2d=cfg.eps2d)
+        if cfg.single_pass or logits is None:
+            out = rasterize(means, quats, scales, opac, colors, logits, view.viewmat, view.K_render,
+                            view.width, view.height, **common)
+            return out, (out if logits is not None else None)
+        out = rasterize(means, quats, scales, opac, colors, None, view.viewmat, view.K_render,
+                        view.width, view.height, **common)
+        sem = rasterize(means, quats, scales, opac, torch.zeros_like(colors), logits, view.viewmat,
+                        view.K_label, view.label_width, view.label_height, **common)
+        return out, sem
+
+    def optimize_step(self, view: KeyframeView, stats: DensifyStats) -> dict[str, float]:
+        """One Adam step on the keyframe; returns the loss values."""
+        cfg = self.cfg
+        self.store.zero_grad()
+        self.balancer_opt.zero_grad(set_to_none=True)
+        out, sem = self.render(view)
+        l_photo = photometric_loss(out.color, view.image, self.window, cfg.ssim_weight)
+        l_sem = None
+        if cfg.semantics and cfg.semantic_loss and view.labels is not None:
+            l_sem = semantic_loss(sem.logits, sem.alpha, view.labels, cfg.opacity_norm, cfg.opacity_eps)
+        total = self.balancer(l_photo, l_sem)
+        total.backward()
+        stats.accumulate(out.means2d_grad, out.visible, out.radii, view.width, view.height)
+        visible = out.visible if sem is None or sem is out else (out.visible | sem.visible)
+        self.store.step(visible)
+        self.balancer_opt.step()
+        return {"photo": float(l_photo.detach()), "sem": float(l_sem.detach()) if l_sem is not None else float("nan"),
+                "total": float(total.detach())}
+
+    @torch.no_grad()
+    def evaluate(self, view: KeyframeView) -> tuple[float, np.ndarray | None]:
+        """PSNR of the colour render against the photometric target, and the rendered labels:
+        argmax of the semantic channels, sky where the accumulated opacity is below sky_alpha."""
+        if self.store.n_active == 0:
+            return psnr_db(torch.zeros_like(view.image), view.image), None
+        out, sem = self.render(view)
+        psnr = psnr_db(out.color, view.image)
+        if sem is None:
+            return psnr, None
+        labels = torch.argmax(sem.logits, dim=-1)
+        labels[sem.alpha < self.cfg.sky_alpha] = SKY
+        return psnr, labels.to(torch.uint8).cpu().numpy()
+
+    def refine(self, view: KeyframeView, stats: DensifyStats) -> RefineStats:
+        cfg = self.cfg
+        return refine(self.store, stats, budget=cfg.budget, grad_threshold=cfg.densify_grad_threshold,
+                      split_scale_m=cfg.split_scale_m, split_factor=cfg.split_factor,
+                      prune_min_opacity=cfg.prune_min_opacity, prune_max_scale_m=cfg.prune_max_scale_m,
+                      prune_max_radius_px=cfg.prune_max_screen_frac * view.width,
+                      viewmat=view.viewmat, K_label=view.K_label, labels=view.labels_np,
+                      caps=self.caps, floors=self.floors, generator=self.generator)
+
+    # ------------------------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {"store": self.store.state_dict(), "balancer": self.balancer.state_dict(),
+                "balancer_opt": self.balancer_opt.state_dict(), "generator": self.generator.get_state(),
+                "keyframes_done": self.keyframes_done}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.store.load_state_dict(state["store"])
+        self.balancer.load_state_dict(state["balancer"])
+        self.balancer_opt.load_state_dict(state["balancer_opt"])
+        self.generator.set_state(state["generator"])
+        self.keyframes_done = int(state["keyframes_done"])

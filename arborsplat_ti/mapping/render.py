@@ -1,0 +1,140 @@
+"""Render any pose from a Gaussian store (active and dormant sets), e.g. for held-out evaluation.
+
+The whole map does not go through the rasterizer: each set (the device's active rows, every host
+block) is first culled to the camera frustum, conservatively: the rasterizer culls a Gaussian by
+its mean's depth (near < z <= far), and a Gaussian whose mean lies more than 3.5 sigma_max (where
+its alpha falls below 1/255 even at opacity 1; sigma <= ln 255) outside a side plane of the frustum,
+widened by 2 px for the 0.3 px^2 dilation, cannot reach a pixel. What remains is rendered in
+depth slices of at most `max_per_pass` Gaussians, front to back, composited with the slice's
+transmittance: C = C_1 + (1 - A_1) C_2, likewise for A, depth and logits. Slices split the
+depth-sorted list the rasterizer would build, so the result equals a single pass except that
+compositing cannot stop early across slices (the 1e-4 transmittance cut-off applies per slice).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+
+from kernels.rasterize import rasterize
+
+from ..classes import SKY, colorize
+from ..data.formats import atomic_write_bytes
+from ..geometry import invert
+from .gaussians import FIELDS, GaussianStore, Rows
+from .sh import eval_colors
+
+SIGMA_REACH = 3.5   # std devs beyond which alpha < 1/255 for any opacity <= 1
+PIXEL_MARGIN = 2.0  # px, covers the 2D dilation
+
+
+@dataclass
+class PoseRender:
+    color: np.ndarray            # (H, W, 3) float32
+    alpha: np.ndarray            # (H, W) accumulated opacity
+    depth: np.ndarray            # (H, W) expected depth (sum w z / A), 0 where A == 0
+    logits: np.ndarray | None    # (H, W, C) normalized semantic logits S / max(A, eps), or None
+    labels: np.ndarray | None    # (H, W) uint8 argmax, sky where alpha < sky_alpha
+    n_rendered: int              # Gaussians that passed the frustum cull
+    n_passes: int
+
+
+def frustum_mask(means: torch.Tensor, log_scales: torch.Tensor, viewmat: torch.Tensor, K: torch.Tensor,
+                 width: int, height: int, near: float, far: float) -> torch.Tensor:
+    """(N,) bool: the Gaussian may contribute to the image (see the module docstring)."""
+    vm = viewmat.to(means)
+    pc = means @ vm[:3, :3].T + vm[:3, 3]
+    reach = SIGMA_REACH * torch.exp(log_scales).max(dim=1).values
+    fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
+    keep = (pc[:, 2] > near) & (pc[:, 2] <= far)
+    # side planes through the camera centre: x/z in [xl, xr], y/z in [yt, yb] (widened image)
+    xl, xr = (-PIXEL_MARGIN - cx) / fx, (width + PIXEL_MARGIN - cx) / fx
+    yt, yb = (-PIXEL_MARGIN - cy) / fy, (height + PIXEL_MARGIN - cy) / fy
+    x, y, z = pc.unbind(1)
+    for a, t in ((x, xl), (y, yt)):                      # a >= t z, signed distance (a - t z) / |n|
+        keep &= (a - t * z) / (1 + t * t) ** 0.5 > -reach
+    for a, t in ((x, xr), (y, yb)):                      # a <= t z
+        keep &= (t * z - a) / (1 + t * t) ** 0.5 > -reach
+    return keep
+
+
+def gather_in_frustum(store: GaussianStore, viewmat: torch.Tensor, K: torch.Tensor, width: int, height: int,
+                      near: float, far: float) -> dict[str, torch.Tensor]:
+    """Fields of every Gaussian (active or dormant) that may contribute, on the store's device."""
+    parts: list[dict[str, torch.Tensor]] = []
+    sets: list[Rows] = [store.active_rows()] + [b.rows for b in store.blocks]
+    for rows in sets:
+        if len(rows) == 0:
+            continue
+        m = frustum_mask(rows.fields["means"], rows.fields["log_scales"], viewmat.to(rows.ids.device),
+                         K, width, height, near, far)
+        if bool(m.any()):
+            parts.append({k: rows.fields[k][m].to(store.device) for k in FIELDS})
+    if not parts:
+        return {k: torch.zeros((0, *store.shapes[k]), device=store.device) for k in FIELDS}
+    return {k: torch.cat([p[k] for p in parts]) for k in FIELDS}
+
+
+@torch.no_grad()
+def render_pose(store: GaussianStore, T_world_cam: np.ndarray, K: np.ndarray, width: int, height: int,
+                *, near: float = 0.01, far: float = 10.0, alpha_max: float = 0.99, eps2d: float = 0.3,
+                semantics: bool = True, opacity_eps: float = 1e-3, sky_alpha: float = 0.1,
+                max_per_pass: int = 2_000_000) -> PoseRender:
+    """Render the map at camera pose T_world_cam (4, 4, OpenCV axes) with intrinsics K at width x height."""
+    dev = store.device
+    viewmat = torch.as_tensor(invert(np.asarray(T_world_cam, np.float64)), dtype=torch.float32, device=dev)
+    Kt = torch.as_tensor(K, dtype=torch.float32, device=dev)
+    g = gather_in_frustum(store, viewmat, Kt, width, height, near, far)
+    n = g["means"].shape[0]
+    C = store.num_classes
+    color = torch.zeros((height, width, 3), device=dev)
+    alpha = torch.zeros((height, width), device=dev)
+    depth = torch.zeros((height, width), device=dev)
+    S = torch.zeros((height, width, C), device=dev)
+    n_passes = 0
+    if n:
+        z = g["means"] @ viewmat[2, :3] + viewmat[2, 3]
+        order = torch.argsort(z, stable=True)
+        center = torch.as_tensor(np.asarray(T_world_cam)[:3, 3], dtype=torch.float32, device=dev)
+        for start in range(0, n, max_per_pass):
+            sl = order[start:start + max_per_pass]
+            f = {k: v[sl] for k, v in g.items()}
+            out = rasterize(f["means"], f["quats"], torch.exp(f["log_scales"]), torch.sigmoid(f["opacity_logits"]),
+                            eval_colors(f["sh_dc"], f["sh_rest"], f["means"], center),
+                            f["sem_logits"] if semantics else None, viewmat, Kt, width, height,
+                            near=near, far=far, alpha_max=alpha_max, eps2d=eps2d)
+            T = (1.0 - alpha)
+            color += T[..., None] * out.color
+            depth += T * out.depth
+            if semantics:
+                S += T[..., None] * out.logits
+            alpha += T * out.alpha
+            n_passes += 1
+    logits = labels = None
+    if semantics:
+        logits_t = S / torch.clamp_min(alpha, opacity_eps)[..., None]
+        lab = torch.argmax(logits_t, dim=-1)
+        lab[alpha < sky_alpha] = SKY
+        logits, labels = logits_t.cpu().numpy(), lab.to(torch.uint8).cpu().numpy()
+    exp_depth = torch.where(alpha > 0, depth / alpha.clamp_min(1e-12), torch.zeros_like(depth))
+    return PoseRender(color.cpu().numpy(), alpha.cpu().numpy(), exp_depth.cpu().numpy(), logits, labels, n,
+                      n_passes)
+
+
+def write_render(render: PoseRender, color_png, labels_png=None, depth_png=None, depth_max_m: float = 20.0) -> None:
+    """Colour (8-bit, clipped), colourized labels, and depth (uint16 millimetres) as PNG files."""
+    def put(path, image):
+        ok, buf = cv2.imencode(".png", image)
+        if not ok:
+            raise RuntimeError(f"PNG encoding failed for {path}")
+        atomic_write_bytes(path, buf.tobytes())
+
+    put(color_png, (np.clip(render.color, 0, 1) * 255 + 0.5).astype(np.uint8)[..., ::-1])
+    if labels_png is not None:
+        if render.labels is None:
+            raise ValueError("the render has no semantic channels")
+        put(labels_png, colorize(render.labels)[..., ::-1])
+    if depth_png is not None:
+        put(depth_png, np.round(np.clip(render.depth, 0, depth_max_m) * 1000).astype(np.uint16))

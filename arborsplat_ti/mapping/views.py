@@ -1,0 +1,133 @@
+"""A keyframe prepared for the mapper: camera at the render and label resolutions, the photometric
+target with sky black, the semantic target, and the keyframe's points.
+
+The keyframe's points are its stereo points (`stereo_points`: the stereo depth back-projected) and,
+when given (`MapperConfig.lidar_points`), the LiDAR returns that fall into the camera's view. Sky is
+every pixel without a monocular depth value (paper Sec. III): sky pixels are black in the
+photometric target (blackened at full resolution, then area-resampled to the render size), and
+stereo points and LiDAR returns that project into sky are discarded, as are points beyond
+`max_point_depth_m`. A LiDAR return is also dropped where it lies behind the stereo surface of its
+pixel (`max(5 %, 0.1 m)`): the LiDAR sits elsewhere on the robot and sees surfaces the camera does
+not. The keyframe's points decide the active set (their 0.1 m voxels) and feed seeding.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+
+from ..data.reader import CameraFrame, backproject
+from ..evaluation.semantic import resize_labels
+from ..geometry import invert
+from ..types import SemanticTarget
+from .config import MapperConfig
+
+
+@dataclass
+class KeyframeView:
+    stamp_ns: int
+    T_world_cam: np.ndarray          # (4, 4) float64
+    viewmat: torch.Tensor            # (4, 4) float32 world -> camera, on the device
+    K_render: torch.Tensor           # (3, 3) float32 intrinsics at the render size
+    K_label: torch.Tensor            # (3, 3) float32 intrinsics at the label size
+    width: int                       # render size
+    height: int
+    label_width: int
+    label_height: int
+    image: torch.Tensor              # (H, W, 3) float32 in [0, 1], sky black, on the device
+    labels: torch.Tensor | None      # (h, w) int64 supervision labels (255 ignore), or None (Ours-NS)
+    labels_np: np.ndarray | None     # the same as uint8, for refinement's candidate classes
+    posterior: np.ndarray | None     # (6, h, w) float32 target posterior, or None
+    points_world: torch.Tensor       # (M, 3) float32 stereo points (non-sky, in range), on the device
+    point_rgb: torch.Tensor          # (M, 3) float32 colour of each point's pixel in [0, 1]
+    point_pixel: np.ndarray          # (M, 2) int64 full-resolution pixel (u, v) of each point
+    point_depth: np.ndarray          # (M,) float32 camera depth of each point [m]
+    full_size: tuple[int, int]       # (W, H) of the camera image
+    gt_labels: np.ndarray | None     # (h, w) uint8 ground-truth labels at the label size, if known
+
+    @property
+    def cam_center(self) -> torch.Tensor:
+        return torch.as_tensor(self.T_world_cam[:3, 3], dtype=torch.float32, device=self.image.device)
+
+
+def photometric_target(rgb: np.ndarray, sky: np.ndarray | None, width: int, height: int) -> np.ndarray:
+    """(H, W, 3) uint8 image and (H, W) bool sky mask -> (height, width, 3) float32, sky black."""
+    img = rgb.astype(np.float32) / 255.0
+    if sky is not None:
+        img = img * (~sky)[..., None]
+    if img.shape[:2] != (height, width):
+        img = cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA)
+    return np.ascontiguousarray(img)
+
+
+def stereo_points(frame: CameraFrame) -> np.ndarray:
+    """(M, 3) camera-frame stereo points: the stereo depth image back-projected at every valid pixel
+    when the frame has one (datasets may store the point cloud thinned; AgriGS-style point_cloud/
+    files from the generator keep one point in 4x4 pixels), else the stored stereo point cloud."""
+    if frame.has("depth"):
+        return backproject(frame.depth_m, frame.camera.K)
+    pts = frame.stereo_points
+    return np.zeros((0, 3), np.float32) if pts is None else pts
+
+
+def prepare_view(frame: CameraFrame, T_world_cam: np.ndarray, target: SemanticTarget | None,
+                 cfg: MapperConfig, device: torch.device, lidar_world: np.ndarray | None = None) -> KeyframeView:
+    """Everything the mapper needs from one keyframe (see the module docstring).
+
+    lidar_world: (L, 3) LiDAR returns in the world frame (deskewed), or None."""
+    cam = frame.camera
+    W, H = cam.width, cam.height
+    mono = frame.mono_inv_depth
+    sky = None if mono is None else (mono <= 0)
+    image = photometric_target(frame.rgb, sky, cfg.render_width, cfg.render_height)
+
+    pts = stereo_points(frame)
+    n_stereo = len(pts)
+    if lidar_world is not None and len(lidar_world):
+        T_cam_world = invert(np.asarray(T_world_cam, np.float64))
+        lidar_cam = (np.asarray(lidar_world, np.float64) @ T_cam_world[:3, :3].T + T_cam_world[:3, 3])
+        pts = np.concatenate([pts, lidar_cam.astype(np.float32)])
+    K = cam.K
+    z = pts[:, 2]
+    ok = (z > cfg.near_m) & (z <= cfg.max_point_depth_m)
+    u = np.floor(pts[:, 0] / np.where(ok, z, 1.0) * K[0, 0] + K[0, 2]).astype(np.int64)
+    v = np.floor(pts[:, 1] / np.where(ok, z, 1.0) * K[1, 1] + K[1, 2]).astype(np.int64)
+    ok &= (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    if sky is not None:
+        ok[ok] &= ~sky[v[ok], u[ok]]
+    depth = frame.depth_m
+    if depth is not None and len(pts) > n_stereo:
+        lid = np.nonzero(ok[n_stereo:])[0] + n_stereo
+        d = depth[v[lid], u[lid]]
+        hidden = (d > 0) & (z[lid] > d + np.maximum(0.05 * d, 0.1))
+        ok[lid[hidden]] = False
+    pts, u, v = pts[ok], u[ok], v[ok]
+    rgb = frame.rgb[v, u].astype(np.float32) / 255.0
+    world = pts.astype(np.float64) @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
+
+    labels = labels_np = posterior = None
+    if target is not None:
+        labels_np = target.labels if cfg.height_prior else target.raw_labels
+        if labels_np.shape != (cfg.label_height, cfg.label_width):
+            raise ValueError(f"semantic target is {labels_np.shape[::-1]}, expected "
+                             f"{cfg.label_width}x{cfg.label_height}")
+        labels = torch.from_numpy(labels_np.astype(np.int64)).to(device)
+        posterior = target.posterior
+    gt = frame.labels_gt
+    gt = None if gt is None else resize_labels(gt, cfg.label_width, cfg.label_height)
+
+    f32 = dict(dtype=torch.float32, device=device)
+    return KeyframeView(
+        stamp_ns=frame.stamp_ns, T_world_cam=np.asarray(T_world_cam, np.float64),
+        viewmat=torch.as_tensor(invert(np.asarray(T_world_cam, np.float64)), **f32),
+        K_render=torch.as_tensor(cam.scaled(cfg.render_width, cfg.render_height).K, **f32),
+        K_label=torch.as_tensor(cam.scaled(cfg.label_width, cfg.label_height).K, **f32),
+        width=cfg.render_width, height=cfg.render_height,
+        label_width=cfg.label_width, label_height=cfg.label_height,
+        image=torch.from_numpy(image).to(device), labels=labels, labels_np=labels_np,
+        posterior=posterior, points_world=torch.as_tensor(world, **f32),
+        point_rgb=torch.as_tensor(rgb, **f32), point_pixel=np.stack([u, v], 1),
+        point_depth=pts[:, 2].astype(np.float32), full_size=(W, H), gt_labels=gt,
+    )

@@ -1,0 +1,71 @@
+"""Orchard layout: where the rows, alleys, row ends and the boundary are, sized to the route.
+
+World frame: z up, rows run along +x. Five rows stand at y = k * row_spacing, k = -1..3. The train
+traversal drives alley A (between rows 0 and 1, y = 0.5 s) in +x from x = 0, turns left around the
+end of row 1 and returns in -x along alley B (between rows 1 and 2, y = 1.5 s), as in the paper's
+Fig. 3. The rows end `EXIT_M` before the turn starts, so the robot leaves the alley before
+turning; they start `ROWS_BEHIND_M` behind the start of the route. The leg length adapts to the
+number of frames: the middle of the turn falls at the middle of the traversal, with a first leg
+of at least `min_leg_m`. With the default (1 m) every sequence of 60 frames or more reaches the
+turn and 70 frames hold all of it (the shortest ones start at the row end); with 8 m every frame
+of a short sequence looks down a real alley (under ~80 frames no turn, all of it from ~140).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .presets import Species
+
+SPEED_MPS = 1.0          # nominal driving speed
+CAMERA_HZ = 10.0
+LIDAR_HZ = 10.0
+EXIT_M = 1.0             # straight drive between the last post of the rows and the start of the turn
+LEG_MIN_M = 1.0          # default shortest first leg: 70 frames hold the whole U-turn
+ROWS_BEHIND_M = 6.0      # rows extend this far behind the start of the train route
+HEADLAND_M = 7.0         # row ends / outer rows to the hedge
+TREELINE_M = 10.0        # hedge to the distant tree line
+VAL_OFFSET_M = 0.3       # lateral offset of the val traversal
+
+
+@dataclass(frozen=True)
+class Layout:
+    species: Species
+    rows_y: np.ndarray       # (5,) row lines, along +x
+    x_start: float           # first trees of every row
+    x_end: float             # last trees of every row
+    leg_m: float             # first straight leg of the train route
+    turn_x: float            # x of the U-turn centre (the turn starts here)
+    turn_y: float            # y of the U-turn centre (row 1)
+    turn_radius_m: float     # train U-turn radius (half the row spacing)
+    alley_y: tuple[float, float]  # alley A, alley B centre lines
+    hedge: tuple[float, float, float, float]     # x0, x1, y0, y1 of the hedge rectangle
+    treeline: tuple[float, float, float, float]  # the distant tree line
+    min_leg_m: float = LEG_MIN_M                 # the shortest first leg this layout was planned with
+
+    @property
+    def row_spacing(self) -> float:
+        return self.species.row_spacing_m
+
+
+def leg_length(duration_s: float, turn_radius: float, speed: float = SPEED_MPS, leg_min: float = LEG_MIN_M) -> float:
+    """First-leg length that puts the middle of the U-turn at the middle of the traversal."""
+    return max(leg_min, 0.5 * (duration_s * speed - math.pi * turn_radius))
+
+
+def plan_layout(species: Species, train_frames: int, min_leg_m: float = LEG_MIN_M) -> Layout:
+    """Rows, alleys and boundary for a train traversal of `train_frames` frames whose first leg is
+    at least `min_leg_m` long."""
+    s = species.row_spacing_m
+    rows_y = np.arange(-1, 4, dtype=np.float64) * s
+    r = 0.5 * s
+    leg = leg_length(train_frames / CAMERA_HZ, r, leg_min=max(min_leg_m, EXIT_M))
+    x_end = leg - EXIT_M
+    x_start = -ROWS_BEHIND_M
+    hedge = (x_start - HEADLAND_M, leg + r + HEADLAND_M, rows_y[0] - HEADLAND_M, rows_y[-1] + HEADLAND_M)
+    treeline = (hedge[0] - TREELINE_M, hedge[1] + TREELINE_M, hedge[2] - TREELINE_M, hedge[3] + TREELINE_M)
+    return Layout(species=species, rows_y=rows_y, x_start=x_start, x_end=x_end, leg_m=leg, turn_x=leg,
+                  turn_y=float(rows_y[2]), turn_radius_m=r, alley_y=(0.5 * s, 1.5 * s), hedge=hedge,
+                  treeline=treeline, min_leg_m=float(min_leg_m))

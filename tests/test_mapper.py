@@ -1,0 +1,435 @@
+"""The mapper: active/dormant store, optimizer rules, switches, schedules, learning, resume.
+
+The learning and run tests use a small generated pear-harvesting sequence (40 frames, 4 keyframes,
+160x100 images, ground-truth poses), rendered and supervised at 160x100 to keep the suite fast on
+two busy cores.
+"""
+import dataclasses
+import json
+import math
+import time
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from arborsplat_ti.classes import GROUND
+from arborsplat_ti.data.reader import open_sequence
+from arborsplat_ti.evaluation.semantic import ConfusionMatrix
+from arborsplat_ti.mapping import MapperConfig, Mapper, apply_variant, prepare_view, run_mapping
+from arborsplat_ti.mapping.gaussians import FIELDS, GaussianStore
+from arborsplat_ti.mapping.losses import LossBalancer, normalized_logits, photometric_loss, semantic_loss
+from arborsplat_ti.mapping.map_io import read_map_ply
+from arborsplat_ti.mapping.refinement import DensifyStats, refine
+from arborsplat_ti.mapping.run import TargetMaker, lidar_world
+from arborsplat_ti.mapping.views import photometric_target
+from arborsplat_ti.segmentation.labeling import select_keyframes
+from arborsplat_ti.sim.generate import generate
+
+LRS = {"means": 1e-3, "log_scales": 5e-3, "quats": 1e-3, "opacity_logits": 5e-2, "sh_dc": 2.5e-3,
+       "sem_logits": 5e-2}
+
+
+# --------------------------------------------------------------------------------------------
+# Store: active/dormant swap
+# --------------------------------------------------------------------------------------------
+def _grid_store(seed=0, n=6000):
+    gen = torch.Generator().manual_seed(seed)
+    store = GaussianStore(torch.device("cpu"), sh_degree=0, lrs=LRS, voxel_size_m=0.1)
+    store.add({
+        "means": torch.rand(n, 3, generator=gen) * 3.0 - 1.5,
+        "log_scales": torch.randn(n, 3, generator=gen) - 4,
+        "quats": torch.randn(n, 4, generator=gen),
+        "opacity_logits": torch.randn(n, generator=gen),
+        "sh_dc": torch.randn(n, 3, generator=gen),
+        "sh_rest": torch.zeros(n, 0, 3),
+        "sem_logits": torch.randn(n, 6, generator=gen),
+    })
+    for _ in range(3):  # non-zero moments
+        store.zero_grad()
+        for name in store.trainable:
+            store.active[name].grad = torch.randn(store.active[name].shape, generator=gen)
+        store.step(torch.ones(store.n_active, dtype=torch.bool))
+    return store
+
+
+def _by_id(rows):
+    order = torch.argsort(rows.ids)
+    return rows.select(order)
+
+
+def _voxel_ids(points: np.ndarray) -> set:
+    return {tuple(v) for v in np.floor(points.astype(np.float64) * 10.0).astype(np.int64)}
+
+
+def test_active_dormant_swap_is_lossless_and_exact():
+    store = _grid_store()
+    before = _by_id(store.all_rows())
+    steps = store.adam_steps()
+    rng = np.random.default_rng(1)
+    # A sequence of "keyframes": points over a moving window, with a return to the first region.
+    windows = [(-1.5, 0.0), (-0.5, 1.0), (0.5, 1.5), (-1.5, -0.2), (-1.5, 1.5)]
+    for lo, hi in windows:
+        pts = np.column_stack([rng.uniform(lo, hi, 4000), rng.uniform(-1.5, 1.5, 4000),
+                               rng.uniform(-1.5, 1.5, 4000)]).astype(np.float32)
+        stats = store.activate(torch.from_numpy(pts))
+        # nothing lost, duplicated or altered (parameters and both Adam moments), ids unique
+        after = _by_id(store.all_rows())
+        assert torch.equal(after.ids, before.ids)
+        for name in FIELDS:
+            assert torch.equal(after.fields[name], before.fields[name]), name
+        for name in store.trainable:
+            assert torch.equal(after.exp_avg[name], before.exp_avg[name])
+            assert torch.equal(after.exp_avg_sq[name], before.exp_avg_sq[name])
+        assert store.adam_steps() == steps
+        # active = exactly the Gaussians sharing a voxel with the points (numpy reference)
+        vox = _voxel_ids(pts)
+        means = before.fields["means"].numpy()
+        want = {int(i) for i, m in zip(before.ids, np.floor(means.astype(np.float64) * 10).astype(np.int64))
+                if tuple(m) in vox}
+        assert set(store.active_ids.tolist()) == want
+        assert stats.kept + stats.reactivated == store.n_active
+        assert store.n_active + store.n_dormant == len(before)
+    assert stats.reactivated > 0 and len(store.blocks) >= 2
+
+
+def test_a_gaussian_moved_out_and_back_optimizes_as_if_it_never_left():
+    a, b = _grid_store(), _grid_store()
+    b.activate(b.active["means"].detach()[[3000, 5000]])              # nearly everything goes dormant
+    assert b.n_dormant > 0.99 * len(b)
+    c = torch.arange(-1.55, 1.6, 0.1)
+    b.activate(torch.cartesian_prod(c, c, c))                          # every voxel: all come back, reordered
+    assert b.n_active == a.n_active and not torch.equal(b.active_ids, a.active_ids)
+    gen = torch.Generator().manual_seed(5)
+    grads = {n: torch.randn(a.active[n].shape, generator=gen) for n in a.trainable}  # by id
+    for s in (a, b):
+        for _ in range(2):
+            s.zero_grad()
+            for n in s.trainable:
+                s.active[n].grad = grads[n][s.active_ids]
+            s.step(torch.ones(s.n_active, dtype=torch.bool))
+    ra, rb = _by_id(a.all_rows()), _by_id(b.all_rows())
+    for n in a.trainable:
+        assert torch.equal(ra.fields[n], rb.fields[n]) and torch.equal(ra.exp_avg_sq[n], rb.exp_avg_sq[n])
+
+
+def test_hidden_rows_are_untouched_by_the_step():
+    store = _grid_store(n=200)
+    vis = torch.zeros(store.n_active, dtype=torch.bool)
+    vis[::2] = True
+    before = store.active_rows()
+    before = type(before)({k: v.clone() for k, v in before.fields.items()},
+                          {k: v.clone() for k, v in before.exp_avg.items()},
+                          {k: v.clone() for k, v in before.exp_avg_sq.items()}, before.ids.clone())
+    store.zero_grad()
+    for name in store.trainable:  # hidden rows have zero gradient, as a render gives them
+        g = torch.randn(store.active[name].shape)
+        g[~vis] = 0
+        store.active[name].grad = g
+    store.step(vis)
+    after = store.active_rows()
+    for name in store.trainable:
+        assert torch.equal(after.fields[name][~vis], before.fields[name][~vis])
+        assert torch.equal(after.exp_avg[name][~vis], before.exp_avg[name][~vis])
+        assert not torch.equal(after.fields[name][vis], before.fields[name][vis])
+
+
+def test_active_cap_bounds_growth():
+    store = GaussianStore(torch.device("cpu"), lrs=LRS, max_active=10)
+    f = {"means": torch.zeros(8, 3), "log_scales": torch.zeros(8, 3), "quats": torch.ones(8, 4),
+         "opacity_logits": torch.zeros(8), "sh_dc": torch.zeros(8, 3), "sh_rest": torch.zeros(8, 0, 3),
+         "sem_logits": torch.zeros(8, 6)}
+    store.add(f)
+    assert store.room() == 2
+    with pytest.raises(ValueError):
+        store.add(f)
+
+
+def test_refine_clones_splits_prunes_within_budget():
+    store = GaussianStore(torch.device("cpu"), lrs=LRS)
+    n = 8
+    means = torch.tensor([[x, 0.0, 3.0] for x in np.linspace(-1, 1, n)], dtype=torch.float32)
+    scales = torch.tensor([0.01, 0.01, 0.2, 0.2, 0.01, 0.01, 0.9, 0.01])   # two large, one oversized
+    opac = torch.tensor([0.5, 0.5, 0.5, 0.5, 0.5, 0.001, 0.5, 0.5])        # one transparent
+    store.add({"means": means, "log_scales": torch.log(scales)[:, None].repeat(1, 3),
+               "quats": torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),
+               "opacity_logits": torch.logit(opac), "sh_dc": torch.zeros(n, 3),
+               "sh_rest": torch.zeros(n, 0, 3), "sem_logits": torch.zeros(n, 6)})
+    stats = DensifyStats.zeros(n, "cpu")
+    stats.grad_sum[:] = torch.tensor([1.0, 0.0, 2.0, 0.5, 3.0, 4.0, 5.0, 0.1])
+    stats.count[:] = 1
+    labels = np.full((10, 16), GROUND, np.uint8)
+    K = torch.tensor([[8.0, 0, 8], [0, 8.0, 5], [0, 0, 1]])
+    out = refine(store, stats, budget=3, grad_threshold=0.2, split_scale_m=0.05, split_factor=1.6,
+                 prune_min_opacity=0.005, prune_max_scale_m=0.5, prune_max_radius_px=1e9,
+                 viewmat=torch.eye(4), K_label=K, labels=labels, caps=None, floors=None,
+                 generator=torch.Generator().manual_seed(0))
+    # candidates above threshold, not pruned: 0 (1.0), 2 (2.0), 3 (0.5), 4 (3.0); top 3 = 4, 2, 0
+    assert out.candidates == 4 and out.selected == 3
+    assert out.split == 1 and out.cloned == 2 and out.pruned == 2
+    assert out.selected_per_class == {"ground": 3}
+    assert store.n_active == n + 3 - 2
+    s = torch.exp(store.active["log_scales"].detach()).max(1).values
+    # the split parent (id 2) and its child both shrank by 1.6; clones keep the size
+    ids = store.active_ids.tolist()
+    assert math.isclose(float(s[ids.index(2)]), 0.2 / 1.6, rel_tol=1e-5)
+    assert sorted(np.round(s.numpy(), 4).tolist()).count(round(0.2 / 1.6, 4)) == 2
+    assert 5 not in ids and 6 not in ids
+
+
+def test_losses_match_their_definitions():
+    torch.manual_seed(0)
+    S = torch.randn(4, 5, 6)
+    A = torch.rand(4, 5) * 0.5 + 0.01
+    y = torch.randint(0, 6, (4, 5))
+    y[0, 0] = 255
+    # eq. 2: the softmax sees S / max(A, eps); fully opaque pixels are unchanged
+    assert torch.allclose(normalized_logits(S, torch.ones(4, 5)), S)
+    ce = semantic_loss(S, A, y)
+    z = (S / A[..., None]).reshape(-1, 6)
+    keep = y.reshape(-1) != 255
+    want = -torch.log_softmax(z[keep], 1)[torch.arange(int(keep.sum())), y.reshape(-1)[keep]].mean()
+    assert torch.allclose(ce, want)
+    assert not torch.allclose(semantic_loss(S, A, y, opacity_norm=False), ce)
+    assert float(semantic_loss(S, A, torch.full((4, 5), 255))) == 0.0
+    # eq. 4 with the pinned weight 0.5 e^2.5
+    bal = LossBalancer()
+    total = bal(torch.tensor(0.3), torch.tensor(0.7)).detach()
+    assert math.isclose(float(total), 0.5 * 0.3 + 0.5 * math.exp(2.5) * 0.7 - 1.25, rel_tol=1e-6)
+    assert list(dict(bal.named_parameters())) == ["v_photo"]
+    assert list(dict(LossBalancer(learn_v_sem=True).named_parameters())) == ["v_photo", "v_sem"]
+    # L_c = 0.8 L1 + 0.2 (1 - SSIM); SSIM of an image with itself is 1
+    from arborsplat_ti.mapping.losses import gaussian_window, ssim
+    img = torch.rand(20, 30, 3)
+    w = gaussian_window()
+    assert math.isclose(float(ssim(img, img, w)), 1.0, rel_tol=1e-5)
+    assert math.isclose(float(photometric_loss(img, img * 0 + 0.5, w)),
+                        0.8 * float((img - 0.5).abs().mean()) + 0.2 * (1 - float(ssim(img, img * 0 + 0.5, w))),
+                        rel_tol=1e-5)
+
+
+# --------------------------------------------------------------------------------------------
+# Generated sequence
+# --------------------------------------------------------------------------------------------
+TEST_CFG = dict(render_width=160, render_height=100, label_width=160, label_height=100, far_m=20.0,
+                max_point_depth_m=20.0, budget=2000, steps_per_keyframe=5)
+
+
+@pytest.fixture(scope="module")
+def sequence(tmp_path_factory):
+    out = tmp_path_factory.mktemp("seq") / "pear"
+    generate("pear_harvesting", out, frames=40, val_frames=2, seed=0, width=160, height=100, progress=False)
+    return open_sequence(out)
+
+
+def _views(seq, cfg, n):
+    trav = seq.train
+    targets = TargetMaker(seq, cfg) if cfg.semantics else None
+    frames = select_keyframes(trav)[:n]
+    assert len(frames) == n
+    T_rc = trav.calibration.inline_camera.T_robot_cam
+    for f in frames:
+        yield prepare_view(f, trav.gt_pose_at(f.stamp_ns) @ T_rc, targets(f) if targets else None, cfg, "cpu",
+                           lidar_world(trav, f.stamp_ns, trav.gt_pose_at) if cfg.lidar_points else None)
+
+
+def _map(seq, cfg, n_keyframes):
+    mapper = Mapper(cfg)
+    results = [mapper.process_keyframe(v) for v in _views(seq, cfg, n_keyframes)]
+    return mapper, results
+
+
+def test_view_blackens_sky_and_drops_sky_points(sequence):
+    cfg = MapperConfig(**TEST_CFG)
+    f = select_keyframes(sequence.train)[0]
+    v = next(_views(sequence, cfg, 1))
+    sky = f.mono_inv_depth <= 0
+    assert sky.any() and not sky.all()
+    u, px = v.point_pixel[:, 0], v.point_pixel[:, 1]
+    assert not sky[px, u].any()                             # no stereo or LiDAR point in the sky
+    assert (v.point_depth <= cfg.max_point_depth_m).all()
+    H, W = sky.shape
+    assert float(photometric_target(f.rgb, sky, W, H)[sky].max()) == 0.0
+    # at the render size, pixels whose whole footprint is sky are black
+    all_sky = cv2.resize(sky.astype(np.float32), (v.width, v.height), interpolation=cv2.INTER_AREA) >= 1.0
+    assert all_sky.sum() > 100 and float(v.image.numpy()[all_sky].max()) == 0.0
+    # LiDAR adds points (e.g. in the stereo matcher's blind left band)
+    stereo_only = next(_views(sequence, dataclasses.replace(cfg, lidar_points=False), 1))
+    assert len(v.point_depth) > len(stereo_only.point_depth)
+
+
+def test_map_learns_colour_and_semantics(sequence):
+    """Training-view PSNR and mIoU (pooled over 3 keyframes, vs ground truth) rise well above their
+    first-step values (the render the first step optimizes: seeded Gaussians at opacity 0.1 with
+    zero logits, which label everything class 0). Measured on this sequence at 160x100, 30 steps
+    per keyframe: PSNR 11.2 -> 17.6 dB, mIoU 0.04 -> 0.56 (the corrected labels themselves score
+    ~0.6 here); the thresholds (16 dB, 0.47) leave ~1.5 dB and ~0.09 of margin."""
+    from arborsplat_ti.mapping.seeding import seed_gaussians
+    cfg = MapperConfig(**{**TEST_CFG, "steps_per_keyframe": 30, "seed_semantics": "zero"})
+    views = list(_views(sequence, cfg, 3))
+    start = Mapper(cfg)
+    start.store.activate(views[0].points_world)
+    seed_gaussians(start.store, views[0], cfg)
+    psnr0, labels0 = start.evaluate(views[0])
+    cm0 = ConfusionMatrix().update(views[0].gt_labels, labels0)
+    mapper = Mapper(cfg)
+    results = [mapper.process_keyframe(v) for v in views]
+    cm = ConfusionMatrix()
+    for v, r in zip(views, results):
+        cm.update(v.gt_labels, r.labels)
+    psnr = float(np.mean([r.psnr_db for r in results]))
+    print(f"first step: PSNR {psnr0:.2f} dB, mIoU {cm0.miou():.3f}; after: PSNR {psnr:.2f} dB, "
+          f"mIoU {cm.miou():.3f} {cm.summary()['iou']}")
+    assert psnr > psnr0 + 5.0 and psnr > 16.0
+    assert cm.miou() > cm0.miou() + 0.4 and cm.miou() > 0.47
+    assert results[-1].loss_last["total"] < results[0].loss_first["total"]
+    assert results[-1].n_dormant > 0 and results[-1].n_dormant + results[-1].n_active == len(mapper.store)
+
+
+def test_semantic_logits_learn_only_from_l_sem_while_visible(sequence):
+    cfg = MapperConfig(**TEST_CFG)
+    mapper = Mapper(cfg)
+    view = next(_views(sequence, cfg, 1))
+    mapper.process_keyframe(view)
+    store = mapper.store
+    # an active Gaussian behind the camera: never visible, so its logits must not move
+    behind = view.T_world_cam[:3, 3] - view.T_world_cam[:3, 2] * 1.0
+    store.add({"means": torch.tensor(behind[None], dtype=torch.float32), "log_scales": torch.full((1, 3), -3.0),
+               "quats": torch.tensor([[1.0, 0, 0, 0]]), "opacity_logits": torch.zeros(1),
+               "sh_dc": torch.zeros(1, 3), "sh_rest": torch.zeros(1, 0, 3), "sem_logits": torch.ones(1, 6)})
+    # the photometric loss alone gives the logits no gradient
+    store.zero_grad()
+    out, _ = mapper.render(view)
+    photometric_loss(out.color, view.image, mapper.window).backward()
+    g = store.active["sem_logits"].grad
+    assert g is None or float(g.abs().max()) == 0.0
+    before = store.active["sem_logits"].detach().clone()
+    ids_before = store.active_ids.clone()
+    stats = DensifyStats.zeros(store.n_active, "cpu")
+    for _ in range(3):
+        mapper.optimize_step(view, stats)
+    after = store.active["sem_logits"].detach()
+    assert torch.equal(store.active_ids, ids_before)
+    assert torch.equal(after[-1], before[-1])              # invisible: unchanged
+    assert not torch.equal(after[:-1], before[:-1])        # visible ones learn
+    # with the semantic loss switched off the logits never change
+    cfg_off = apply_variant(MapperConfig(**TEST_CFG), "no-sem-loss")
+    m2, res = _map(sequence, cfg_off, 1)
+    assert "sem_logits" not in m2.store.trainable
+    assert float(m2.store.active["sem_logits"].abs().max()) == 0.0
+    assert math.isnan(res[0].loss_last["sem"]) and res[0].labels is not None
+
+
+def test_switches_change_what_they_claim(sequence):
+    base = MapperConfig(**{**TEST_CFG, "steps_per_keyframe": 3})
+    # Ours-NS: no segmentation targets, no logits rendered, no labels
+    ns = apply_variant(base, "ns")
+    m, r = _map(sequence, ns, 1)
+    assert r[0].labels is None and "sem_logits" not in m.store.trainable
+    assert math.isnan(r[0].loss_last["sem"])
+    # learned v_sem moves from 0; pinned stays at -2.5
+    m, _ = _map(sequence, apply_variant(base, "learned-vsem"), 1)
+    assert m.balancer.learn_v_sem and float(m.balancer.v_sem) != 0.0
+    m, _ = _map(sequence, base, 1)
+    assert float(m.balancer.v_sem) == -2.5 and float(m.balancer.v_photo) != 0.0
+    # no height prior: the raw labels supervise; they differ from the corrected ones here
+    v_raw = next(_views(sequence, apply_variant(base, "no-height-prior"), 1))
+    v_cor = next(_views(sequence, base, 1))
+    assert (v_raw.labels_np != v_cor.labels_np).any()
+    tm = TargetMaker(sequence, apply_variant(base, "no-height-prior"))
+    t = tm(select_keyframes(sequence.train)[0])
+    assert np.array_equal(v_raw.labels_np, t.raw_labels)
+    # no opacity normalization: the loss the mapper optimizes is softmax(S)
+    m = Mapper(apply_variant(base, "no-opacity-norm"))
+    m.store.activate(v_cor.points_world)
+    from arborsplat_ti.mapping.seeding import seed_gaussians
+    seed_gaussians(m.store, v_cor, m.cfg)
+    m.store.active["sem_logits"].data.normal_()
+    out, sem = m.render(v_cor)
+    l_plain = semantic_loss(sem.logits, sem.alpha, v_cor.labels, opacity_norm=False)
+    l_norm = semantic_loss(sem.logits, sem.alpha, v_cor.labels, opacity_norm=True)
+    want = float(m.balancer(photometric_loss(out.color, v_cor.image, m.window), l_plain))
+    got = m.optimize_step(v_cor, DensifyStats.zeros(m.store.n_active, "cpu"))["total"]
+    assert math.isclose(got, want, rel_tol=1e-5) and not math.isclose(float(l_plain), float(l_norm), rel_tol=1e-3)
+    # a zero cap on sky: no sky candidate is densified
+    capped = dataclasses.replace(base, class_caps={"sky": 0.0, "ground": 0.0})
+    _, r = _map(sequence, capped, 2)
+    assert all("sky" not in x.refine.selected_per_class and "ground" not in x.refine.selected_per_class for x in r)
+    _, r = _map(sequence, base, 2)
+    assert any("ground" in x.refine.selected_per_class for x in r)
+
+
+def test_schedules_fixed_and_until_next(sequence):
+    cfg = MapperConfig(**TEST_CFG)
+    view = next(_views(sequence, cfg, 1))
+    calls = []
+
+    def after_four():
+        calls.append(1)
+        return len(calls) >= 4
+    assert Mapper(cfg).process_keyframe(view, should_stop=after_four).steps == 4
+    # a keyframe that is already due still gets one step
+    assert Mapper(cfg).process_keyframe(view, should_stop=lambda: True).steps == 1
+    m = Mapper(cfg)
+    t0 = time.perf_counter()
+    r = m.process_keyframe(view, should_stop=lambda: time.perf_counter() >= t0 + 1.0)
+    assert r.steps > 1 and time.perf_counter() - t0 >= 1.0
+    assert Mapper(cfg).process_keyframe(view).steps == cfg.steps_per_keyframe
+
+
+def _assert_same_rows(ra, rb):
+    assert torch.equal(ra.ids, rb.ids)
+    for name in FIELDS:
+        assert torch.equal(ra.fields[name], rb.fields[name]), name
+
+
+def test_same_inputs_and_seed_give_the_same_map_and_a_restored_mapper_continues_identically(sequence):
+    cfg = MapperConfig(**{**TEST_CFG, "steps_per_keyframe": 4})
+    views = list(_views(sequence, cfg, 3))
+    a, b = Mapper(cfg), Mapper(cfg)
+    for v in views[:2]:
+        ra, rb = a.process_keyframe(v), b.process_keyframe(v)
+        assert ra.refine.selected == rb.refine.selected and ra.psnr_db == rb.psnr_db
+    _assert_same_rows(a.store.all_rows(), b.store.all_rows())
+    # a mapper restored from a's state (through the checkpoint format) continues exactly like a
+    c = Mapper(cfg)
+    c.load_state_dict(torch.load(_save(a.state_dict()), weights_only=True))
+    ra, rc = a.process_keyframe(views[2]), c.process_keyframe(views[2])
+    assert ra.psnr_db == rc.psnr_db and ra.refine.split == rc.refine.split
+    _assert_same_rows(a.store.all_rows(), c.store.all_rows())
+    assert a.store.adam_steps() == c.store.adam_steps()
+    assert float(a.balancer.v_photo) == float(c.balancer.v_photo)
+
+
+def _save(state):
+    import io
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    buf.seek(0)
+    return buf
+
+
+def test_run_mapping_writes_the_run_and_resume_equals_uninterrupted(sequence, tmp_path):
+    # Ours-NS: its inputs are deterministic (the ground-plane RANSAC of the semantic targets is
+    # multi-threaded in Open3D and may differ between runs), so maps can be compared bit for bit.
+    cfg = apply_variant(MapperConfig(**{**TEST_CFG, "steps_per_keyframe": 4}), "ns")
+    a = run_mapping(sequence, tmp_path / "a", cfg, variant="ns", max_keyframes=3)
+    run_mapping(sequence, tmp_path / "c", cfg, variant="ns", max_keyframes=2)        # "interrupted" after 2
+    c = run_mapping(sequence, tmp_path / "c", cfg, variant="ns", max_keyframes=3, resume=True)
+    _assert_same_rows(read_map_ply(tmp_path / "a" / "map.ply")[0], read_map_ply(tmp_path / "c" / "map.ply")[0])
+    assert a["n_keyframes"] == c["n_keyframes"] == 3 and a["psnr_train_db"] == c["psnr_train_db"]
+    assert a["miou_tv"] is None
+    # the full configuration writes every metric tools/map.py promises
+    full = MapperConfig(**{**TEST_CFG, "steps_per_keyframe": 3})
+    m = run_mapping(sequence, tmp_path / "f", full, max_keyframes=2)
+    saved = json.loads((tmp_path / "f" / "metrics.json").read_text())
+    for key in ("psnr_train_db", "miou_tv", "struct_miou_tv", "iou_tv", "n_gaussians", "max_active_gaussians",
+                "steps_per_keyframe_median", "wall_s"):
+        assert saved[key] == m[key] and saved[key] is not None
+    assert set(saved["iou_tv"]) == {"sky", "ground", "canopy", "trunk", "trellis", "fruit"}
+    assert saved["n_gaussians"] == len(read_map_ply(tmp_path / "f" / "map.ply")[0])
+    assert saved["steps_per_keyframe_median"] == 3 and saved["max_active_gaussians"] >= saved["n_active_final"]
+    # a checkpoint of another configuration is refused
+    with pytest.raises(ValueError):
+        run_mapping(sequence, tmp_path / "f", dataclasses.replace(full, budget=7), max_keyframes=2, resume=True)

@@ -1,0 +1,160 @@
+"""End to end: tools/map.py (the online pipeline) on a tiny generated sequence, deterministic mode."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from arborsplat_ti.backend import select_backend
+from arborsplat_ti.data.formats import stamp_name
+from arborsplat_ti.evaluation.run_metrics import HEADLINE, evaluate_run
+from arborsplat_ti.evaluation.trajectory import read_tum
+from arborsplat_ti.fusion.records import SemanticCloudPoints
+from arborsplat_ti.mapping.map_io import load_checkpoint, read_map_ply
+from arborsplat_ti.sim.generate import generate
+
+REPO = Path(__file__).resolve().parents[1]
+
+STEPS = 2
+SMALL = ["mapper.render_width=80", "mapper.render_height=50", "mapper.label_width=80",
+         "mapper.label_height=50", "mapper.budget=500"]
+
+
+@pytest.fixture(scope="module")
+def sequence(tmp_path_factory) -> Path:
+    select_backend("cpu")
+    out = tmp_path_factory.mktemp("seq") / "pear"
+    generate("pear_harvesting", out, frames=110, val_frames=40, width=160, height=100, progress=False)
+    return out
+
+
+def map_cli(*args: str | Path, wait: bool = True):
+    """tools/map.py in a fresh process (its own Taichi: one CPU thread in the deterministic mode)."""
+    cmd = [sys.executable, str(REPO / "tools" / "map.py"), *map(str, args), "--arch", "cpu",
+           "--config", str(REPO / "configs" / "pear.yaml"), *[a for s in SMALL for a in ("--set", s)]]
+    env = {**os.environ, "TI_CPU_MAX_NUM_THREADS": "1"}
+    if not wait:
+        return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
+
+
+@pytest.fixture(scope="module")
+def full_run(sequence, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "full"
+    res = map_cli(sequence, "--out", out, "--steps-per-keyframe", STEPS, "--rerun", out / "run.rrd",
+                  "--mcap", out / "run.mcap")
+    assert res.returncode == 0, res.stderr[-3000:]
+    return out, json.loads((out / "metrics.json").read_text())
+
+
+def test_metrics_present_and_sane(full_run):
+    out, m = full_run
+    for key in HEADLINE:
+        assert key in m, key
+    assert m["n_keyframes_train"] >= 8 and m["n_keyframes_val"] >= 2
+    assert 0 <= m["ate_train_m"] < 0.5 and 0 <= m["ate_val_m"] < 1.0
+    assert 8 < m["psnr_train_db"] < 40 and 5 < m["psnr_val_db"] < 40
+    assert 0 < m["ssim_train"] <= 1 and 0 < m["ssim_val"] <= 1
+    for key in ("miou_tv", "miou_ho", "struct_miou_tv", "struct_miou_ho", "cloud_struct_miou_naive",
+                "cloud_struct_miou_fused"):
+        assert 0.1 < m[key] <= 1.0, (key, m[key])
+    assert m["iou_tv"]["ground"] > 0.5 and set(m["iou_ho"]) == {"sky", "ground", "canopy", "trunk", "trellis",
+                                                                   "fruit"}
+    assert m["steps_per_keyframe_median"] == STEPS
+    assert 0 < m["max_active_gaussians"] <= m["n_gaussians"]
+
+
+def test_files_readable(full_run):
+    out, m = full_run
+    rows, _ = read_map_ply(out / "map.ply")
+    assert len(rows) == m["n_gaussians"]
+    assert len(SemanticCloudPoints.from_ply(out / "semantic_cloud.ply")) > 100
+    for name, n in (("train", m["n_keyframes_train"]), ("val", m["n_keyframes_val"])):
+        stamps, poses = read_tum(out / f"trajectory_{name}.tum")
+        gt_stamps, _ = read_tum(out / f"gt_{name}.tum")
+        assert len(stamps) == n and np.array_equal(stamps, gt_stamps) and poses.shape == (n, 4, 4)
+    report = (out / "report.md").read_text()
+    for png in ("trajectories.png", "views.png", "iou.png"):
+        assert png in report and (out / png).stat().st_size > 1000
+    rerun_bin = Path(sys.executable).with_name("rerun")
+    res = subprocess.run([str(rerun_bin), "rrd", "verify", str(out / "run.rrd")], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    from mcap.reader import make_reader
+    with open(out / "run.mcap", "rb") as f:
+        topics = {ch.topic for _, ch, _ in make_reader(f).iter_messages()}
+    assert len(topics) >= 4
+
+
+def test_evaluate_recomputes(full_run):
+    out, m = full_run
+    again = evaluate_run(out)
+    for key in ("ate_train_m", "ate_val_m", "psnr_val_db", "miou_tv", "miou_ho", "cloud_struct_miou_fused"):
+        assert again[key] == pytest.approx(m[key], abs=1e-6), key
+
+
+def test_resume_after_ctrl_c_matches_uninterrupted_run(sequence, full_run, tmp_path):
+    out = tmp_path / "resumed"
+    proc = map_cli(sequence, "--out", out, "--steps-per-keyframe", STEPS, "--quiet", wait=False)
+    t0 = time.time()
+    while proc.poll() is None and time.time() - t0 < 600:     # Ctrl-C once 3 keyframes are mapped
+        ckpt = out / "checkpoint.pt"
+        if ckpt.is_file() and load_checkpoint(ckpt)["keyframes_done"] >= 3:
+            proc.send_signal(signal.SIGINT)
+            break
+        time.sleep(0.5)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-3000:]
+    assert "--resume" in err and (out / "map.ply").is_file()     # the map so far is kept
+    done = load_checkpoint(out / "checkpoint.pt")["keyframes_done"]
+    assert 3 <= done < full_run[1]["n_keyframes_train"]
+    res = map_cli(sequence, "--out", out, "--steps-per-keyframe", STEPS, "--quiet", "--resume")
+    assert res.returncode == 0, res.stderr[-3000:]
+    # The resumed run maps the same keyframes and ends with a map of the same size and quality.
+    # Bit-identical maps are NOT asserted: two runs of the same command (uninterrupted ones too)
+    # can differ in the 4th decimal from the first keyframe on when the machine is loaded
+    # (source not yet found; TI_CPU_MAX_NUM_THREADS=1 and one KISS-ICP thread are not enough).
+    a, _ = read_map_ply(full_run[0] / "map.ply")
+    b, _ = read_map_ply(out / "map.ply")
+    assert abs(len(a) - len(b)) <= 0.02 * len(a)
+    m = json.loads((out / "metrics.json").read_text())
+    f = full_run[1]
+    assert m["n_keyframes_train"] == f["n_keyframes_train"] and m["n_keyframes_val"] == f["n_keyframes_val"]
+    assert m["ate_train_m"] == pytest.approx(f["ate_train_m"], abs=1e-3)
+    assert m["psnr_train_db"] == pytest.approx(f["psnr_train_db"], abs=0.3)
+    assert m["miou_tv"] == pytest.approx(f["miou_tv"], abs=0.03)
+
+
+def test_empty_sequence_folder(tmp_path):
+    (tmp_path / "empty").mkdir()
+    res = map_cli(tmp_path / "empty", "--out", tmp_path / "run", "--steps-per-keyframe", 1, "--quiet")
+    assert res.returncode == 2 and "calibration.yaml" in res.stderr, res.stderr[-3000:]
+
+
+def test_sequence_without_lidar(sequence, tmp_path):
+    seq = tmp_path / "nolidar"
+    shutil.copytree(sequence, seq)
+    shutil.rmtree(seq / "train" / "ouster" / "points")
+    res = map_cli(seq, "--out", tmp_path / "run", "--steps-per-keyframe", 1, "--quiet")
+    assert res.returncode == 2 and "ouster/points" in res.stderr, res.stderr[-3000:]
+
+
+def test_corrupt_image_mid_sequence(sequence, full_run, tmp_path):
+    seq = tmp_path / "corrupt"
+    shutil.copytree(sequence, seq)
+    stamps, _ = read_tum(full_run[0] / "trajectory_train.tum")
+    k = 3
+    (bad,) = (seq / "train" / "zed_multi").glob(f"*/rgb/{stamp_name(int(stamps[k]))}.*")
+    bad.write_bytes(b"not a jpeg")
+    out = tmp_path / "run"
+    res = map_cli(seq, "--out", out, "--steps-per-keyframe", 1, "--quiet")
+    assert res.returncode == 2 and bad.name in res.stderr, res.stderr[-3000:]
+    assert load_checkpoint(out / "checkpoint.pt")["keyframes_done"] == k   # what was done is kept
+    assert (out / "map.ply").is_file() and (out / "trajectory_train.tum").is_file()
