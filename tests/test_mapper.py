@@ -330,9 +330,9 @@ def test_switches_change_what_they_claim(sequence):
     assert math.isnan(r[0].loss_last["sem"])
     # learned v_sem moves from 0; pinned stays at -2.5
     m, _ = _map(sequence, apply_variant(base, "learned-vsem"), 1)
-    assert m.balancer.learn_v_sem and float(m.balancer.v_sem) != 0.0
+    assert m.balancer.learn_v_sem and float(m.balancer.v_sem.detach()) != 0.0
     m, _ = _map(sequence, base, 1)
-    assert float(m.balancer.v_sem) == -2.5 and float(m.balancer.v_photo) != 0.0
+    assert float(m.balancer.v_sem) == -2.5 and float(m.balancer.v_photo.detach()) != 0.0
     # no height prior: the raw labels supervise; they differ from the corrected ones here
     v_raw = next(_views(sequence, apply_variant(base, "no-height-prior"), 1))
     v_cor = next(_views(sequence, base, 1))
@@ -399,7 +399,7 @@ def test_same_inputs_and_seed_give_the_same_map_and_a_restored_mapper_continues_
     assert ra.psnr_db == rc.psnr_db and ra.refine.split == rc.refine.split
     _assert_same_rows(a.store.all_rows(), c.store.all_rows())
     assert a.store.adam_steps() == c.store.adam_steps()
-    assert float(a.balancer.v_photo) == float(c.balancer.v_photo)
+    assert float(a.balancer.v_photo.detach()) == float(c.balancer.v_photo.detach())
 
 
 def _save(state):
