@@ -66,7 +66,7 @@ from .mapping.config import apply_variant
 from .mapping.losses import ssim
 from .mapping.map_io import load_checkpoint, save_checkpoint, save_map
 from .mapping.mapper import KeyframeResult, Mapper
-from .mapping.run import MappingScore, _release_images, lidar_world, release_schedule
+from .mapping.run import MappingScore, lidar_world, release_schedule
 from .mapping.sh import eval_colors
 from .mapping.views import prepare_view
 from .odometry import LidarOdometry
@@ -108,7 +108,7 @@ def _segmentation_main(root: str, hp_cfg, segmenter_kind: str, in_q, out_q) -> N
                 out_q.put(("error", name, index, f"{type(exc).__name__}: {exc}"))
                 continue
             finally:
-                _release_images(frame)
+                frame.release()
             out_q.put(("target", name, index, (target, time.perf_counter() - t0)))
     except BaseException:
         out_q.put(("error", None, -1, traceback.format_exc()))
@@ -405,7 +405,7 @@ def run_pipeline(sequence, out_dir, cfg: RunConfig | None = None, opts: RunOptio
                     scan = trav.load_scan(*trav.scan_files[scan_i])
                     recorder.log_scan(kf.stamp_ns, kf.T_world_robot @ trav.calibration.T_robot_lidar, scan.points)
                     recorder.log_trajectory(kf.stamp_ns, name, np.array([p[:3, 3] for p in tr.poses]))
-                _release_images(kf.frame)
+                kf.frame.release()
                 main_s.append(time.perf_counter() - t_kf)
                 if progress is not None:
                     progress(Progress(name, kf.index + 1, result, time.perf_counter() - t_kf,

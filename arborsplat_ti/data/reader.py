@@ -71,6 +71,12 @@ class CameraFrame:
     def has(self, part: str) -> bool:
         return part in self.paths
 
+    def release(self) -> None:
+        """Drop the loaded images, so that a long traversal holds only the frames in use."""
+        for name in ("rgb", "depth_m", "stereo_points", "mono_inv_depth", "segmenter_scores",
+                     "labels_gt", "depth_gt_m"):
+            self.__dict__.pop(name, None)  # functools.cached_property stores values here
+
     def _checked(self, part: str, image: np.ndarray) -> np.ndarray:
         h, w = image.shape[:2]
         if (w, h) != (self.camera.width, self.camera.height):

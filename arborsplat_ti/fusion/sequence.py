@@ -36,14 +36,6 @@ from .helper import FusionHelper, FusionResult
 from .records import FusionInput
 from .scoring import CloudScore, ReferenceView, score_clouds
 
-_CACHED_PARTS = ("rgb", "depth_m", "stereo_points", "mono_inv_depth", "segmenter_scores", "labels_gt")
-
-
-def _release(frame: CameraFrame) -> None:
-    """Drop a frame's cached images (cached_property values) so a long route stays bounded."""
-    for part in _CACHED_PARTS:
-        frame.__dict__.pop(part, None)
-
 
 def heldout_frames(traversal: Traversal, exclude_ns: set[int], min_dt_s: float = 1.0,
                    min_dist_m: float = 0.5) -> list[CameraFrame]:
@@ -66,7 +58,7 @@ def _views(traversal: Traversal, frames: list[CameraFrame]) -> Iterator[Referenc
     for frame in frames:
         cam = frame.camera
         labels = frame.labels_gt
-        _release(frame)
+        frame.release()
         if labels is None:
             continue
         T = traversal.gt_pose_at(frame.stamp_ns) @ cam.T_robot_cam
@@ -107,7 +99,7 @@ def fuse_sequence(sequence: Sequence | os.PathLike | str, out_dir: os.PathLike |
                 kf = Keyframe(k, name, frame, T_wr, T_wr)
                 target = apply_height_prior(segmenter.scores(frame, PROMPTS), frame, tracker, prior)
                 helper.put(FusionInput.from_keyframe(kf, target))
-                _release(frame)
+                frame.release()
                 helper.poll()
                 if progress is not None:
                     progress(name, k + 1, len(frames))

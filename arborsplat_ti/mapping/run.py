@@ -121,14 +121,6 @@ def lidar_world(traversal: Traversal, stamp_ns: int,
     return np.einsum("nij,nj->ni", Ti[:, :3, :3], p) + Ti[:, :3, 3]
 
 
-def _release_images(frame: CameraFrame) -> None:
-    """Drop a frame's loaded images (functools.cached_property values), so that a long traversal
-    holds only the frame in use."""
-    for name in ("rgb", "depth_m", "stereo_points", "mono_inv_depth", "segmenter_scores", "labels_gt",
-                 "depth_gt_m"):
-        frame.__dict__.pop(name, None)
-
-
 def release_schedule(stamps_ns: list[int], speed: float) -> Callable[[int, float], Callable[[], bool]]:
     """The "until next" schedule in replay: keyframe k+1 is released (stamp_{k+1} - stamp_0) / speed
     seconds after the run starts; the last keyframe gets the median keyframe interval. Returns
@@ -207,7 +199,7 @@ def run_mapping(sequence, out_dir, cfg: MapperConfig | None = None, *, poses: st
         result = mapper.process_keyframe(view, None if stopper is None else stopper(k, t_sched))
         score.add(result, view.gt_labels, view.labels_np)
         peak = max(peak, result.n_active_peak)
-        _release_images(frame)
+        frame.release()
         if progress is not None:
             progress(k + 1, len(frames), result)
         if save and checkpoint_every > 0 and ((k + 1) % checkpoint_every == 0 or k + 1 == len(frames)):
