@@ -45,10 +45,6 @@ class Layout:
     treeline: tuple[float, float, float, float]  # the distant tree line
     min_leg_m: float = LEG_MIN_M                 # the shortest first leg this layout was planned with
 
-    @property
-    def row_spacing(self) -> float:
-        return self.species.row_spacing_m
-
 
 def leg_length(duration_s: float, turn_radius: float, speed: float = SPEED_MPS, leg_min: float = LEG_MIN_M) -> float:
     """First-leg length that puts the middle of the U-turn at the middle of the traversal."""

@@ -37,10 +37,6 @@ class Route:
         self.segments = segments
         self.starts = np.concatenate([[0.0], np.cumsum([s.length for s in segments])])
 
-    @property
-    def length(self) -> float:
-        return float(self.starts[-1])
-
     def sample(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Arc length -> x, y, heading (beyond the end, the last segment continues)."""
         s = np.asarray(s, np.float64)
