@@ -86,16 +86,16 @@ def _grown(t: torch.Tensor, rows: int) -> torch.Tensor:
     return out
 
 
-class VoteGrid:
-    """Per-voxel class evidence Σ w p, observation count and mean point position (sparse)."""
+class _SparseGrid:
+    """Voxels of a fixed size in a hash table, with per-voxel columns (row i = slot i) that grow
+    with the number of occupied voxels, never with the bounding box."""
 
-    def __init__(self, voxel_size_m: float = 0.1, num_classes: int = NUM_CLASSES,
-                 device: torch.device | str = "cpu"):
+    _columns: tuple[str, ...] = ()  # attribute names of the per-voxel tensors
+
+    def __init__(self, voxel_size_m: float, device: torch.device | str):
         self.voxel_size = float(voxel_size_m)
         self.device = torch.device(device)
         self.table = VoxelHashTable(self.device)
-        self._evidence = torch.zeros((0, num_classes), dtype=torch.float32, device=self.device)
-        self._offset_sum = torch.zeros((0, 3), dtype=torch.float32, device=self.device)
         self._counts = torch.zeros(0, dtype=torch.int32, device=self.device)
 
     @property
@@ -107,12 +107,8 @@ class VoteGrid:
         return self.table.keys
 
     @property
-    def evidence(self) -> torch.Tensor:
-        """(n, C) float32 view of the accumulated Σ w p."""
-        return self._evidence[: self.n]
-
-    @property
     def counts(self) -> torch.Tensor:
+        """(n,) int32 observations per voxel."""
         return self._counts[: self.n]
 
     @property
@@ -121,16 +117,43 @@ class VoteGrid:
         return voxel_centres(self.keys, self.voxel_size)
 
     @property
+    def nbytes(self) -> int:
+        own = sum(t.numel() * t.element_size() for t in (getattr(self, c) for c in self._columns + ("_counts",)))
+        return own + self.table.nbytes
+
+    def _insert(self, keys: torch.Tensor) -> tuple[torch.Tensor, int, int]:
+        """Insert (M,) voxel keys; grow every column to the new voxel count.
+        Returns (M,) slots and the voxel counts before and after."""
+        n0 = self.n
+        slots = self.table.insert(keys)
+        n1 = self.n
+        for c in self._columns + ("_counts",):
+            setattr(self, c, _grown(getattr(self, c), n1))
+        return slots, n0, n1
+
+
+class VoteGrid(_SparseGrid):
+    """Per-voxel class evidence Σ w p, observation count and mean point position (sparse)."""
+
+    _columns = ("_evidence", "_offset_sum")
+
+    def __init__(self, voxel_size_m: float = 0.1, num_classes: int = NUM_CLASSES,
+                 device: torch.device | str = "cpu"):
+        super().__init__(voxel_size_m, device)
+        self._evidence = torch.zeros((0, num_classes), dtype=torch.float32, device=self.device)
+        self._offset_sum = torch.zeros((0, 3), dtype=torch.float32, device=self.device)
+
+    @property
+    def evidence(self) -> torch.Tensor:
+        """(n, C) float32 view of the accumulated Σ w p."""
+        return self._evidence[: self.n]
+
+    @property
     def mean_positions(self) -> torch.Tensor:
         """(n, 3) float64 mean position of the voxel's accumulated observations."""
         corner = unpack_keys(self.keys).to(torch.float64) * self.voxel_size
         c = self.counts.clamp_min(1).to(torch.float64)[:, None]
         return corner + self._offset_sum[: self.n].to(torch.float64) / c
-
-    @property
-    def nbytes(self) -> int:
-        own = sum(t.numel() * t.element_size() for t in (self._evidence, self._offset_sum, self._counts))
-        return own + self.table.nbytes
 
     def add(self, points_world: torch.Tensor, probs: torch.Tensor, weights: torch.Tensor) -> int:
         """Accumulate M observations ((M, 3) world points, (M, C) posteriors, (M,) weights); returns new voxels."""
@@ -138,38 +161,24 @@ class VoteGrid:
             return 0
         pts = points_world.to(device=self.device, dtype=torch.float64)
         ijk = voxel_indices(pts, self.voxel_size)
-        n0 = self.n
-        slots = self.table.insert(pack_keys(ijk))
-        n1 = self.n
-        self._evidence = _grown(self._evidence, n1)
-        self._offset_sum = _grown(self._offset_sum, n1)
-        self._counts = _grown(self._counts, n1)
+        slots, n0, n1 = self._insert(pack_keys(ijk))
         offsets = (pts - ijk.to(torch.float64) * self.voxel_size).to(torch.float32)
         accumulate_votes(self._evidence, self._offset_sum, self._counts, slots,
                          weights.to(torch.float32), probs.to(torch.float32), offsets)
         return n1 - n0
 
 
-class FirstLabelGrid:
+class FirstLabelGrid(_SparseGrid):
     """Naive transfer: a voxel keeps the label of its first observation (first keyframe; within
     it, the first point in the keyframe's stereo point order), with that posterior's peak as
     confidence. Later observations only count."""
 
+    _columns = ("_labels", "_confidence")
+
     def __init__(self, voxel_size_m: float = 0.1, device: torch.device | str = "cpu"):
-        self.voxel_size = float(voxel_size_m)
-        self.device = torch.device(device)
-        self.table = VoxelHashTable(self.device)
+        super().__init__(voxel_size_m, device)
         self._labels = torch.zeros(0, dtype=torch.uint8, device=self.device)
         self._confidence = torch.zeros(0, dtype=torch.float32, device=self.device)
-        self._counts = torch.zeros(0, dtype=torch.int32, device=self.device)
-
-    @property
-    def n(self) -> int:
-        return self.table.n
-
-    @property
-    def keys(self) -> torch.Tensor:
-        return self.table.keys
 
     @property
     def labels(self) -> torch.Tensor:
@@ -179,31 +188,14 @@ class FirstLabelGrid:
     def confidence(self) -> torch.Tensor:
         return self._confidence[: self.n]
 
-    @property
-    def counts(self) -> torch.Tensor:
-        return self._counts[: self.n]
-
-    @property
-    def centres(self) -> torch.Tensor:
-        return voxel_centres(self.keys, self.voxel_size)
-
-    @property
-    def nbytes(self) -> int:
-        own = sum(t.numel() * t.element_size() for t in (self._labels, self._confidence, self._counts))
-        return own + self.table.nbytes
-
     def add(self, points_world: torch.Tensor, probs: torch.Tensor) -> int:
         """Label the voxels first reached by these (M, 3) points with argmax of their (M, C) posteriors."""
         m = points_world.shape[0]
         if m == 0:
             return 0
         keys = pack_keys(voxel_indices(points_world.to(device=self.device, dtype=torch.float64), self.voxel_size))
-        n0 = self.n
-        slots = self.table.insert(keys).to(torch.int64)
-        n1 = self.n
-        self._labels = _grown(self._labels, n1)
-        self._confidence = _grown(self._confidence, n1)
-        self._counts = _grown(self._counts, n1)
+        slots, n0, n1 = self._insert(keys)
+        slots = slots.to(torch.int64)
         self._counts.index_add_(0, slots, torch.ones(m, dtype=torch.int32, device=self.device))
         new = slots >= n0
         if n1 > n0:
