@@ -95,9 +95,12 @@ def test_round_trip(sequence):
             assert ((f.mono_inv_depth == 0) == (depth == 0)).all()
             assert f.segmenter_scores.shape == (5, H // 2, W // 2)
             assert len(f.stereo_points) == int((depth > 0).sum())
-        # Poses: stamps exact to the nanosecond precision of the CSV, interpolation exact at samples.
+        # Poses: stamps exact to the nanosecond (the file names; the float ts column is ~0.24 us
+        # coarse), so a lookup at the exact first and last stamps is inside the range.
         ts_true = np.array([ts for ts, _, _ in truth["poses"]])
-        assert np.abs(trav.pose_stamps_ns - ts_true).max() < 1000
+        np.testing.assert_array_equal(trav.pose_stamps_ns, ts_true)
+        assert np.allclose(trav.gt_pose_at(int(ts_true[-1]))[:3, 3], truth["poses"][-1][1], atol=1e-9)
+        assert np.allclose(trav.gt_pose_at(int(ts_true[0]))[:3, 3], truth["poses"][0][1], atol=1e-9)
         mid = (trav.pose_stamps_ns[1] + trav.pose_stamps_ns[2]) // 2
         T = trav.gt_pose_at(mid)
         assert np.allclose(T[:3, 3], 0.5 * (truth["poses"][1][1] + truth["poses"][2][1]), atol=1e-6)

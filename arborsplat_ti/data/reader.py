@@ -323,17 +323,25 @@ def _open_traversal(root: Path, name: str, calibration: Calibration) -> Traversa
     return Traversal(name, root, calibration, stamps, poses, scan_files, frames, missing)
 
 
+_STAMP_FLOAT_TOL_NS = 1000   # a float ts this close to the file-name stamp is that stamp
+
+
 def _read_poses(pose_dir: Path) -> tuple[np.ndarray, np.ndarray]:
     files = _stamped_files(pose_dir, (".csv",))
     if not files:
         raise DatasetError(pose_dir, "pose folder holds no <sec>-<nsec>.csv file")
-    rows, sources = [], []
-    for _, path in files:
+    rows, sources, stamp_rows = [], [], []
+    for name_ns, path in files:
         arr = read_pose_csv(path)
         rows.append(arr)
         sources += [path] * len(arr)
+        # A float64 `ts` at ~1.7e9 s resolves only ~0.24 us, so a row that is the file's own stamp
+        # takes the exact nanoseconds of the file name (pose lookups at exact sensor stamps);
+        # other rows of a multi-row file keep their float stamp.
+        ns = np.round(arr[:, 0] * 1e9).astype(np.int64)
+        stamp_rows.append(np.where(np.abs(ns - name_ns) <= _STAMP_FLOAT_TOL_NS, name_ns, ns))
     data = np.concatenate(rows)
-    stamps = np.round(data[:, 0] * 1e9).astype(np.int64)
+    stamps = np.concatenate(stamp_rows)
     backwards = np.nonzero(np.diff(stamps) <= 0)[0]
     if backwards.size:
         k = backwards[0] + 1
