@@ -130,6 +130,8 @@ def test_scores_and_sky_resampling():
     s[2, :, :4] = 1.0
     r = resample_scores(s, 4, 2)
     np.testing.assert_allclose(r[2], [[1, 1, 0, 0], [1, 1, 0, 0]])
+    odd = resample_scores(np.full((5, 150, 240), 0.5, np.float32), 160, 100)  # non-integer shrink
+    assert odd.shape == (5, 100, 160) and np.allclose(odd, 0.5)
     mono = np.ones((4, 8), np.float32)
     mono[:2] = 0.0
     mono[2, 0] = 0.0                                 # a quarter of one footprint: not sky

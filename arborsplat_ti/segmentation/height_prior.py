@@ -83,9 +83,10 @@ def resample_scores(scores: np.ndarray, width: int, height: int) -> np.ndarray:
     if s.shape[1:] == (height, width):
         return s.copy()
     shrink = width < s.shape[2] and height < s.shape[1]
-    hwc = cv2.resize(np.ascontiguousarray(s.transpose(1, 2, 0)), (width, height),
-                     interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
-    return np.clip(hwc.reshape(height, width, -1).transpose(2, 0, 1), 0.0, None).astype(np.float32)
+    interp = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
+    # one channel at a time: OpenCV's area resize takes at most 4 channels at non-integer factors
+    out = np.stack([cv2.resize(np.ascontiguousarray(c), (width, height), interpolation=interp) for c in s])
+    return np.clip(out, 0.0, None).astype(np.float32)
 
 
 def _block_starts(n_src: int, n_dst: int) -> np.ndarray:
