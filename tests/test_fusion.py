@@ -410,6 +410,8 @@ def test_fuse_sequence_runs_the_helper_and_writes_clouds_and_metrics(orchards, p
         assert set(m[f"cloud_iou_{cloud}"]) == {"sky", "ground", "canopy", "trunk", "trellis", "fruit"}
         assert 0.0 < m[f"coverage_{cloud}_point"] < m[f"coverage_{cloud}"]
     assert m["keyframes_fused"] == sum(m["reference_keyframes"].values()) >= 7
+    obs = m["fused_observations_per_voxel"]
+    assert obs["mean"] >= 1.0 and 0.0 < obs["single_share"] < 1.0
     for name in ("semantic_cloud.ply", "semantic_cloud_naive.ply"):
         cloud = SemanticCloudPoints.from_ply(tmp_path / name)
         assert len(cloud) == m[f"voxels_{'naive' if 'naive' in name else 'fused'}"]

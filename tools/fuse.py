@@ -82,7 +82,9 @@ def main(argv=None) -> int:
     console.print(f"one pixel per voxel centre: struct. mIoU naive {fmt(m['cloud_struct_miou_naive_point'])}, "
                   f"fused {fmt(m['cloud_struct_miou_fused_point'])} (coverage {100 * m['coverage_fused_point']:.1f} %)")
     t = m["fusion_ms_per_keyframe"]
-    console.print(f"fusion: {m['voxels_fused']} voxels, {m['overshoot_discarded']} of {m['trunk_observations']} "
+    obs = m["fused_observations_per_voxel"]
+    console.print(f"fusion: {m['voxels_fused']} voxels ({fmt(obs['mean'])} observations each on average, "
+                  f"{fmt(obs['single_share'])} of them seen once), {m['overshoot_discarded']} of {m['trunk_observations']} "
                   f"trunk observations gated, {m['height_gate']['relabelled']} voxels height-gated; "
                   f"{t['median']:.0f} ms per keyframe (median, max {t['max']:.0f} ms)")
     console.print(f"wrote {args.out}/semantic_cloud.ply, semantic_cloud_naive.ply, cloud_metrics.json")

@@ -144,6 +144,9 @@ def _metrics(seq: Sequence, cfg: FusionConfig, result: FusionResult, total: dict
     update_ms = 1e3 * np.array([h.seconds for h in result.history])
     gated = sum(h.overshoot_discarded for h in result.history)
     trunk = sum(h.trunk_observations for h in result.history)
+    # How much eq. 5 has to vote with: a voxel observed once keeps argmax_c pi_c^-beta p(c) of its
+    # single posterior, so there the fused label differs from naive only through the class shares.
+    observations = result.fused.observations
     return {
         "sequence": str(seq.root),
         "cloud_struct_miou_naive": total["naive"].summary()["miou_structural"],
@@ -168,6 +171,10 @@ def _metrics(seq: Sequence, cfg: FusionConfig, result: FusionResult, total: dict
         "all_keyframes": _score_block(total),
         "voxels_fused": len(result.fused),
         "voxels_naive": len(result.naive),
+        "fused_observations_per_voxel": {
+            "mean": round(float(observations.mean()), 3) if len(observations) else None,
+            "single_share": round(float((observations == 1).mean()), 4) if len(observations) else None,
+        },
         "class_counts_fused": {CLASS_NAMES[k]: v for k, v in result.fused.class_counts().items()},
         "class_counts_naive": {CLASS_NAMES[k]: v for k, v in result.naive.class_counts().items()},
         "overshoot_discarded": gated,
