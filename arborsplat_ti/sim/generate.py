@@ -43,7 +43,7 @@ from .segmenter import SegmenterModel, confusion, iou_per_class, miou, raw_label
 from .stereo import MAX_DEPTH_M, StereoMatcher, bleed_counts, bleed_fraction, stereo_points
 from .trajectory import Trajectory, path_length, train_route, val_route
 
-GENERATOR_VERSION = 2
+GENERATOR_VERSION = 3   # 3: segmenter masks binarized at 0.5 (no score tails), as SAM 3
 T0_NS = 1_700_000_000_123_456_789
 PERIOD_NS = 100_000_000
 CAMERA_OFFSET_NS = 37_654_321

@@ -24,7 +24,9 @@ Errors, in the order they are applied (all drawn from the frame's generator, so 
    second best: trunk-labelled pixels above the trunk ceiling, which the height prior vetoes.
 3. Soft, misplaced boundaries: masks are area-averaged to the score resolution, blurred
    (`blur_sigma_px`), sharpened by `mask_gain` (clipped to 1), and every class map is shifted by
-   its own random sub-pixel offset (up to `shift_px`).
+   its own random sub-pixel offset (up to `shift_px`). A pixel then belongs to a class's mask only
+   where its mask probability reaches `mask_threshold`, SAM 3's own binarization as our live
+   segmenter applies it (`segmentation.segmenter.class_score_map`): no score tails outside masks.
 4. Missed fruit: each fruit detection is dropped with probability `p_fruit_miss`; the crown's
    canopy mask covers the fruit at `fruit_in_canopy` of its score, so a missed fruit reads as canopy.
 5. Canopy spilling: crowns read as solid blobs (a grey closing of radius `canopy_close_px`; the
@@ -64,6 +66,7 @@ class SegmenterModel:
     p_leader_as_trunk: float = 0.8
     blur_sigma_px: float = 1.0
     mask_gain: float = 1.6
+    mask_threshold: float = 0.5
     shift_px: float = 1.0
     p_fruit_miss: float = 0.25
     fruit_in_canopy: float = 0.5
@@ -129,12 +132,13 @@ def simulate_scores(model: SegmenterModel, labels: np.ndarray, instance: np.ndar
         m = cv2.resize(member[k], (w, h), interpolation=cv2.INTER_AREA)
         v = cv2.GaussianBlur(v, (0, 0), sigma)
         m = cv2.GaussianBlur(m, (0, 0), sigma)
-        mean_score = np.where(m > 1e-4, v / np.maximum(m, 1e-4), 0.0)
-        prob = np.clip(m * model.mask_gain, 0.0, 1.0)
+        mean_score = np.where(m > 1e-4, v / np.maximum(m, 1e-4), 0.0).astype(np.float32)
+        prob = np.clip(m * model.mask_gain, 0.0, 1.0).astype(np.float32)
         dx, dy = rng.uniform(-model.shift_px, model.shift_px, 2)
         A = np.array([[1.0, 0.0, dx], [0.0, 1.0, dy]], np.float32)
-        out[k] = cv2.warpAffine((mean_score * prob).astype(np.float32), A, (w, h), flags=cv2.INTER_LINEAR,
-                                borderMode=cv2.BORDER_REPLICATE)
+        mean_score, prob = (cv2.warpAffine(x, A, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+                            for x in (mean_score, prob))
+        out[k] = mean_score * np.where(prob >= model.mask_threshold, prob, 0.0)
 
     sky_low = cv2.resize((labels == SKY).astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) > 0.5
     ground_low = cv2.resize(is_g.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) > 0.5
