@@ -9,4 +9,5 @@ mapper:
   max_active: 3600000
   far_m: 10.0
   max_point_depth_m: 10.0
+  max_stereo_depth_m: 10.0
 fusion_threads: 2

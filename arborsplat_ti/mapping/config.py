@@ -20,7 +20,22 @@ class MapperConfig:
     max_active: int = 400_000            # active cap; growth (seeding, densification) stops at it.
                                          # Paper: 3.6e6 (a 24 GB RTX 4090); CPU: 4e5 keeps the
                                          # per-step cost bounded on 2 cores
-    max_point_depth_m: float = 20.0      # keyframe points beyond this depth are not used (= far_m)
+    max_point_depth_m: float = 20.0      # LiDAR returns beyond this depth are not used (= far_m)
+    max_stereo_depth_m: float = 6.0      # stereo points beyond this depth are not used: the
+                                         # generated stereo's median |error| is 0.07 m at 2-4 m,
+                                         # 0.24 m at 4-6 m, 0.76 m at 6-8 m, 2-3 m beyond 10 m
+                                         # (vs depth_gt, pear harvesting 320x200), and a Gaussian seeded off its
+                                         # surface is a floater in every other view. LiDAR covers
+                                         # the far range
+    activate_visible: bool = True        # besides the paper's voxel rule, activate what the keyframe
+                                         # sees: Gaussians in front of (or within noise of) its stereo
+                                         # surface or against its sky. With the voxel rule alone, a
+                                         # Gaussian off every later keyframe's surface voxels (a
+                                         # floater, one seeded from noisy depth, a crown edge over
+                                         # the sky) is never active again, so no view corrects it,
+                                         # and the final map renders it everywhere (measured: the
+                                         # final map at the training poses scored 0.31 mIoU against
+                                         # 0.61 right after each keyframe's optimization)
     lidar_points: bool = True            # LiDAR returns in the camera's view join the keyframe's
                                          # points (activation and seeding), sky returns discarded
                                          # (paper Sec. IV-A); False: stereo points only
@@ -109,7 +124,7 @@ class MapperConfig:
         """The paper's full scale (Sec. IV-D): 960x600 colour, B = 75k, 3.6 M active Gaussians,
         AgriGS-SLAM's 10 m far plane."""
         return MapperConfig(render_width=960, render_height=600, budget=75_000, max_active=3_600_000,
-                            far_m=10.0, max_point_depth_m=10.0)
+                            far_m=10.0, max_point_depth_m=10.0, max_stereo_depth_m=10.0)
 
     def class_ids(self, table: dict[str, float], what: str) -> dict[int, float]:
         """{"trunk": 0.25} -> {3: 0.25}; unknown names raise ValueError."""

@@ -7,7 +7,9 @@ K = (d+1)^2 - 1 for SH degree d, sem_logits (N, C) with C = 6.
 Active/dormant split (paper Sec. III-B, after AgriGS-SLAM, fixed 0.1 m voxels): after each keyframe
 arrives, `activate(points_world)` keeps active only the Gaussians whose mean shares a voxel with the
 keyframe's stereo points; the others go dormant, and dormant ones in those voxels come back.
-Voxel keys and the membership test are Taichi kernels (kernels/voxel_hash.py).
+Voxel keys and the membership test are Taichi kernels (kernels/voxel_hash.py). With a `seen` test
+(`MapperConfig.activate_visible`, views.VisibleSpace) the Gaussians the keyframe sees, in front of
+or at its observed surface or against its sky, are active too (every dormant block is tested).
 
 Nothing is lost, duplicated or altered by a move: each Gaussian carries a persistent id, its
 parameters and its two Adam moments (exp_avg, exp_avg_sq) travel with it bit for bit, and the
@@ -28,6 +30,7 @@ semantic logits change only while their Gaussian is active and visible (paper Se
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 import torch
@@ -241,32 +244,43 @@ class GaussianStore:
     # ------------------------------------------------------------------------------------------
     # Active / dormant swap
     # ------------------------------------------------------------------------------------------
-    def activate(self, points_world: torch.Tensor) -> SwapStats:
-        """Keep active exactly the Gaussians sharing a voxel with `points_world` (M, 3).
+    def activate(self, points_world: torch.Tensor, seen: Callable[[torch.Tensor], torch.Tensor] | None = None
+                 ) -> SwapStats:
+        """Keep active exactly the Gaussians sharing a voxel with `points_world` (M, 3) or, when
+        `seen` is given ((N, 3) means -> (N,) bool, e.g. `VisibleSpace.contains`), seen by the keyframe.
 
-        Active ones outside those voxels go dormant (one new host block), dormant ones inside come
-        back (appended to the active set, in block order). The active cap does not limit this:
-        it bounds growth (seeding and densification), as in the paper ("adds up to B while fewer
+        Active ones outside those go dormant (one new host block), dormant ones inside come back
+        (appended to the active set, in block order). The active cap does not limit this: it
+        bounds growth (seeding and densification), as in the paper ("adds up to B while fewer
         than 3.6 M are active")."""
         vs = self.voxel_size_m
         pts = points_world.to(self.device, torch.float32)
         stats = SwapStats()
         pkeys = torch.unique(voxel_keys(pts, vs)) if pts.shape[0] else torch.zeros(0, dtype=torch.int64, device=self.device)
         table = VoxelTable(pkeys)
+
+        def selected(keys: torch.Tensor, means: torch.Tensor) -> torch.Tensor:
+            hit = table.contains(keys)
+            return hit if seen is None else hit | seen(means)
+
         rows = self.active_rows()
         akeys = voxel_keys(rows.fields["means"], vs)
-        keep = table.contains(akeys)
+        keep = selected(akeys, rows.fields["means"])
         stats.kept = int(keep.sum())
         stats.deactivated = self.n_active - stats.kept
         returning: list[Rows] = []
-        if pts.shape[0] and self.blocks:
-            pvox = torch.floor(pts.double() / vs).to(torch.int64)
-            plo, phi = pvox.min(0).values.cpu().numpy(), pvox.max(0).values.cpu().numpy()
+        if (pts.shape[0] or seen is not None) and self.blocks:
+            if pts.shape[0]:
+                pvox = torch.floor(pts.double() / vs).to(torch.int64)
+                plo, phi = pvox.min(0).values.cpu().numpy(), pvox.max(0).values.cpu().numpy()
             blocks = []
             for b in self.blocks:
-                if (b.hi >= plo).all() and (b.lo <= phi).all():
+                near_points = pts.shape[0] > 0 and (b.hi >= plo).all() and (b.lo <= phi).all()
+                if near_points or seen is not None:
                     stats.blocks_tested += 1
-                    back = table.contains(b.keys)
+                    back = table.contains(b.keys) if near_points else torch.zeros(len(b.keys), dtype=torch.bool)
+                    if seen is not None:
+                        back |= seen(b.rows.fields["means"]).cpu()
                     if back.any():
                         returning.append(b.rows.select(back))
                         stay = ~back

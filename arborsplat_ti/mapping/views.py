@@ -6,7 +6,8 @@ when given (`MapperConfig.lidar_points`), the LiDAR returns that fall into the c
 every pixel without a monocular depth value (paper Sec. III): sky pixels are black in the
 photometric target (blackened at full resolution, then area-resampled to the render size), and
 stereo points and LiDAR returns that project into sky are discarded, as are points beyond
-`max_point_depth_m`. A LiDAR return is also dropped where it lies behind the stereo surface of its
+`max_stereo_depth_m` (stereo; its error grows with the square of depth) or `max_point_depth_m`
+(LiDAR). A LiDAR return is also dropped where it lies behind the stereo surface of its
 pixel (`max(5 %, 0.1 m)`): the LiDAR sits elsewhere on the robot and sees surfaces the camera does
 not. The keyframe's points decide the active set (their 0.1 m voxels) and feed seeding.
 """
@@ -21,8 +22,39 @@ import torch
 from ..data.reader import CameraFrame, backproject
 from ..evaluation.semantic import resize_labels
 from ..geometry import invert
+from ..segmentation.height_prior import min_pool_depth, sky_mask
 from ..types import SemanticTarget
 from .config import MapperConfig
+
+
+@dataclass
+class VisibleSpace:
+    """What one keyframe sees, for activation: a point is seen when it projects into the image no
+    deeper than the surface observed at its pixel plus a margin (stereo noise), or anywhere up
+    to `far_m` in front of sky. Pixels without a depth value that are not sky see nothing."""
+
+    viewmat: torch.Tensor            # (4, 4) float32 world -> camera
+    K: torch.Tensor                  # (3, 3) float32 intrinsics at the depth map's size
+    surface_m: torch.Tensor          # (h, w) float32 nearest observed depth [m]; inf on sky, 0 unknown
+    near_m: float
+    far_m: float
+    margin_m: float = 0.1            # at least this much behind the surface still counts as seen
+    margin_rel: float = 0.05         # ... or this share of the surface depth, if larger
+
+    def contains(self, means: torch.Tensor) -> torch.Tensor:
+        """(N, 3) world points -> (N,) bool seen by the keyframe (on the points' device)."""
+        vm = self.viewmat.to(means)
+        pc = means @ vm[:3, :3].T + vm[:3, 3]
+        z = pc[:, 2]
+        h, w = self.surface_m.shape
+        zs = torch.where(z > self.near_m, z, torch.ones_like(z))
+        u = torch.floor(pc[:, 0] / zs * float(self.K[0, 0]) + float(self.K[0, 2]))
+        v = torch.floor(pc[:, 1] / zs * float(self.K[1, 1]) + float(self.K[1, 2]))
+        ok = (z > self.near_m) & (z <= self.far_m) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        surface = torch.zeros_like(z)
+        surface[ok] = self.surface_m.to(means.device)[v[ok].long(), u[ok].long()]
+        limit = surface + torch.clamp_min(self.margin_rel * surface, self.margin_m)
+        return ok & (surface > 0) & (z <= limit)
 
 
 @dataclass
@@ -46,6 +78,7 @@ class KeyframeView:
     point_depth: np.ndarray          # (M,) float32 camera depth of each point [m]
     full_size: tuple[int, int]       # (W, H) of the camera image
     gt_labels: np.ndarray | None     # (h, w) uint8 ground-truth labels at the label size, if known
+    visible: VisibleSpace | None = None  # what the keyframe sees (activation beyond the voxel rule)
 
     @property
     def cam_center(self) -> torch.Tensor:
@@ -91,7 +124,8 @@ def prepare_view(frame: CameraFrame, T_world_cam: np.ndarray, target: SemanticTa
         pts = np.concatenate([pts, lidar_cam.astype(np.float32)])
     K = cam.K
     z = pts[:, 2]
-    ok = (z > cfg.near_m) & (z <= cfg.max_point_depth_m)
+    is_stereo = np.arange(len(pts)) < n_stereo
+    ok = (z > cfg.near_m) & (z <= np.where(is_stereo, cfg.max_stereo_depth_m, cfg.max_point_depth_m))
     u = np.floor(pts[:, 0] / np.where(ok, z, 1.0) * K[0, 0] + K[0, 2]).astype(np.int64)
     v = np.floor(pts[:, 1] / np.where(ok, z, 1.0) * K[1, 1] + K[1, 2]).astype(np.int64)
     ok &= (u >= 0) & (u < W) & (v >= 0) & (v < H)
@@ -119,15 +153,22 @@ def prepare_view(frame: CameraFrame, T_world_cam: np.ndarray, target: SemanticTa
     gt = None if gt is None else resize_labels(gt, cfg.label_width, cfg.label_height)
 
     f32 = dict(dtype=torch.float32, device=device)
+    viewmat = torch.as_tensor(invert(np.asarray(T_world_cam, np.float64)), **f32)
+    K_label = torch.as_tensor(cam.scaled(cfg.label_width, cfg.label_height).K, **f32)
+    visible = None
+    if cfg.activate_visible and depth is not None:
+        surface = min_pool_depth(depth, cfg.label_width, cfg.label_height, cfg.near_m, cfg.max_stereo_depth_m)
+        if sky is not None:
+            surface[sky_mask(mono, cfg.label_width, cfg.label_height, 0.5)] = np.inf
+        visible = VisibleSpace(viewmat, K_label, torch.from_numpy(surface), cfg.near_m, cfg.far_m)
     return KeyframeView(
         stamp_ns=frame.stamp_ns, T_world_cam=np.asarray(T_world_cam, np.float64),
-        viewmat=torch.as_tensor(invert(np.asarray(T_world_cam, np.float64)), **f32),
-        K_render=torch.as_tensor(cam.scaled(cfg.render_width, cfg.render_height).K, **f32),
-        K_label=torch.as_tensor(cam.scaled(cfg.label_width, cfg.label_height).K, **f32),
+        viewmat=viewmat, K_render=torch.as_tensor(cam.scaled(cfg.render_width, cfg.render_height).K, **f32),
+        K_label=K_label,
         width=cfg.render_width, height=cfg.render_height,
         label_width=cfg.label_width, label_height=cfg.label_height,
         image=torch.from_numpy(image).to(device), labels=labels, labels_np=labels_np,
         posterior=posterior, points_world=torch.as_tensor(world, **f32),
         point_rgb=torch.as_tensor(rgb, **f32), point_pixel=np.stack([u, v], 1),
-        point_depth=pts[:, 2].astype(np.float32), full_size=(W, H), gt_labels=gt,
+        point_depth=pts[:, 2].astype(np.float32), full_size=(W, H), gt_labels=gt, visible=visible,
     )
