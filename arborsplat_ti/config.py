@@ -14,6 +14,7 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .classes import CLASS_NAMES, PROMPTED_CLASSES, PROMPTS
 from .configtree import ConfigError, load_yaml, parse_overrides, to_dict, update
 from .fusion.config import FusionConfig
 from .mapping.config import MapperConfig
@@ -27,6 +28,9 @@ class RunConfig:
     keyframe_translation_m: float = 1.0     # keyframe selector (paper: 1.0 m / 15 deg)
     keyframe_rotation_deg: float = 15.0
     segmenter: str = "precomputed"          # arborsplat_ti.segmentation.make_segmenter kind
+    prompts: dict = field(default_factory=lambda: {CLASS_NAMES[c]: t for c, t in PROMPTS.items()})
+                                            # class name -> text prompt, one per prompted class
+                                            # (paper Sec. IV-D: one set for both species)
     fusion_threads: int = 1                 # threads of the fusion helper process
     cloud_score_radius_m: float = 0.05      # footprint radius when scoring the semantic cloud
     sample_views: int = 3                   # report rows per traversal
@@ -41,6 +45,19 @@ class RunConfig:
         hp = for_species(species, enabled=self.mapper.height_prior, label_width=self.mapper.label_width,
                          label_height=self.mapper.label_height)
         return update(hp, self.height_prior, "height_prior.")
+
+    def prompt_table(self) -> dict[int, str]:
+        """{class id: prompt} for the five prompted classes; ConfigError naming what is wrong."""
+        names = {CLASS_NAMES[c] for c in PROMPTED_CLASSES}
+        unknown, missing = set(self.prompts) - names, names - set(self.prompts)
+        if unknown or missing:
+            raise ConfigError(f"prompts: need exactly one prompt for each of {sorted(names)}"
+                              + (f"; unknown {sorted(unknown)}" if unknown else "")
+                              + (f"; missing {sorted(missing)}" if missing else ""))
+        empty = sorted(n for n, t in self.prompts.items() if not str(t).strip())
+        if empty:
+            raise ConfigError(f"prompts: empty prompt for {empty}")
+        return {CLASS_NAMES.index(n): str(t) for n, t in self.prompts.items()}
 
     def to_json(self) -> str:
         return json.dumps(to_dict(self), sort_keys=True)
@@ -66,4 +83,5 @@ def load_run_config(path=None, overrides: list[str] | None = None) -> RunConfig:
     for data in layers:
         cfg = update(cfg, data)
     cfg.mapper.validate()
+    cfg.prompt_table()
     return cfg

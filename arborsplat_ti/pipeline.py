@@ -85,7 +85,7 @@ class PipelineError(RuntimeError):
 # ----------------------------------------------------------------------------------------------
 # Segmentation process
 # ----------------------------------------------------------------------------------------------
-def _segmentation_main(root: str, hp_cfg, segmenter_kind: str, in_q, out_q) -> None:
+def _segmentation_main(root: str, hp_cfg, segmenter_kind: str, prompts: dict[int, str], in_q, out_q) -> None:
     try:
         torch.set_num_threads(1)
         from .segmentation import SemanticLabeler, make_segmenter
@@ -100,7 +100,8 @@ def _segmentation_main(root: str, hp_cfg, segmenter_kind: str, in_q, out_q) -> N
             name, index, stamp_ns = msg
             frame = frames[name][stamp_ns]
             if name not in labelers:
-                labelers[name] = SemanticLabeler(hp_cfg, seq.traversals[name].calibration.inline_camera, segmenter)
+                labelers[name] = SemanticLabeler(hp_cfg, seq.traversals[name].calibration.inline_camera, segmenter,
+                                                 prompts)
             t0 = time.perf_counter()
             try:
                 target = labelers[name](frame)
@@ -118,11 +119,12 @@ class SegmentationWorker:
     """Parent side of the segmentation process: `submit(keyframe)` never blocks, `get(keyframe)`
     waits for that keyframe's SemanticTarget (keyframes are labelled in submission order)."""
 
-    def __init__(self, root: Path, hp_cfg, segmenter_kind: str = "precomputed"):
+    def __init__(self, root: Path, hp_cfg, segmenter_kind: str, prompts: dict[int, str]):
         ctx = mp.get_context("spawn")
         self._in, self._out = ctx.Queue(), ctx.Queue()
         self._proc = ctx.Process(target=_segmentation_main, name="arborsplat-segmentation",
-                                 args=(str(root), hp_cfg, segmenter_kind, self._in, self._out), daemon=True)
+                                 args=(str(root), hp_cfg, segmenter_kind, prompts, self._in, self._out),
+                                 daemon=True)
         self._proc.start()
         self._done: dict[tuple[str, int], SemanticTarget] = {}
         self.seconds: dict[str, list[float]] = {}    # per traversal: segmentation + prior per keyframe
@@ -331,7 +333,7 @@ def run_pipeline(sequence, out_dir, cfg: RunConfig | None = None, opts: RunOptio
     recorder: Recorder = make_recorder(opts.rerun, opts.mcap)
     try:
         if mcfg.semantics:     # Ours-NS runs no segmentation, so there is nothing to fuse either
-            seg = SegmentationWorker(seq.root, hp_cfg, cfg.segmenter)
+            seg = SegmentationWorker(seq.root, hp_cfg, cfg.segmenter, cfg.prompt_table())
             helper = FusionHelper(cfg.fusion, publish_path=out / "semantic_cloud.ply", threads=cfg.fusion_threads)
         for name, trav in seq.traversals.items():
             train = name == "train"

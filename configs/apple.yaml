@@ -1,8 +1,14 @@
 # Apple (paper Sec. IV-D): canopy >= 0.6 m, trunk <= 0.9 m, trellis components reaching >= 0.8 m.
-# The segmenter prompts are the fixed table of arborsplat_ti/classes.py (PROMPTS).
+# Prompts: one text prompt per class, the same set for both species and all stages (Sec. IV-D).
 include: cpu.yaml
 species: apple
 height_prior:
   canopy_min_m: 0.6
   trunk_max_m: 0.9
   trellis_min_height_m: 0.8
+prompts:
+  ground: grassy orchard ground
+  canopy: tree branches and leaves
+  trunk: tree trunk
+  trellis: vertical pole and wire
+  fruit: round fruit

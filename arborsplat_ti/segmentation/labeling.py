@@ -39,13 +39,14 @@ class SemanticLabeler:
     the order); it returns the keyframe's `SemanticTarget` at the label resolution."""
 
     def __init__(self, cfg: HeightPriorConfig, camera: CameraCalibration,
-                 segmenter: Segmenter | None = None):
+                 segmenter: Segmenter | None = None, prompts: Mapping[int, str] = PROMPTS):
         self.cfg = cfg
         self.segmenter = segmenter or PrecomputedSegmenter()
+        self.prompts = dict(prompts)
         self.tracker = GroundPlaneTracker(cfg.plane, up_cam=camera_up(camera))
 
     def __call__(self, frame: CameraFrame) -> SemanticTarget:
-        return apply_height_prior(self.segmenter.scores(frame, PROMPTS), frame, self.tracker, self.cfg)
+        return apply_height_prior(self.segmenter.scores(frame, self.prompts), frame, self.tracker, self.cfg)
 
 
 def select_keyframes(traversal: Traversal, translation_m: float = 1.0,
