@@ -1,5 +1,5 @@
 # CPU-scale default (2 cores): the mapper's CPU defaults (240x150 colour = label resolution,
-# one rasterizer pass; B = 4000 per refinement; 400k active cap), 30 steps per keyframe in the
+# one rasterizer pass; B = 4000 per refinement; 400k active cap), 40 steps per keyframe in the
 # deterministic mode. `python tools/map.py` uses this file when --config is not given.
 mapper:
   render_width: 240
@@ -8,5 +8,5 @@ mapper:
   label_height: 150
   budget: 4000
   max_active: 400000
-  steps_per_keyframe: 30
+  steps_per_keyframe: 40
 fusion_threads: 1
