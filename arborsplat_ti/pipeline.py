@@ -27,11 +27,10 @@ frame. From then on only odometry is used; ATE aligns each traversal anyway.
 Interruption: after every training keyframe the mapper, the training-view scores and the run
 state go to RUN_DIR/checkpoint.pt (atomically); `resume=True` replays odometry and segmentation
 over the keyframes already mapped (both deterministic; the fusion helper is fed them again) and
-continues. Known gap: the same command run twice is not always bit-identical (differences in the
-4th decimal from the first keyframe on were seen on a loaded machine, source not yet found), so a
-resumed run matches an uninterrupted one in keyframes and quality, not bit for bit. On Ctrl-C or an
-error the map so far is written too (map.ply) and the error names its file. Every output is
-written atomically.
+continues. In the deterministic mode the same command gives the same bytes (the ground plane's
+RANSAC is our seeded one: Open3D's was the source of run-to-run differences), so a resumed run
+ends with the uninterrupted run's map. On Ctrl-C or an error the map so far is written too
+(map.ply) and the error names its file. Every output is written atomically.
 """
 from __future__ import annotations
 

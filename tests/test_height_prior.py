@@ -12,6 +12,7 @@ from arborsplat_ti.segmentation import (
     GroundPlaneTracker, HeightPriorConfig, PlaneFitConfig, apply_height_prior, camera_up,
     correct_labels, for_species,
 )
+from arborsplat_ti.segmentation.ground_plane import ransac_plane
 from arborsplat_ti.segmentation.height_prior import min_pool_depth, resample_scores, sky_mask
 
 # OpenCV camera looking along the robot's x axis, level: x_cam = -y_robot, y_cam = -z_robot.
@@ -53,6 +54,18 @@ def test_level_ground_is_fitted_and_deterministic():
     np.testing.assert_array_equal(a.normal, b.normal)
     assert a.offset == b.offset
     assert a.height_of(np.array([[0.0, 1.2, 5.0]]))[0] == pytest.approx(0.0, abs=0.03)
+
+
+def test_ransac_plane_finds_the_plane_among_outliers_and_repeats_exactly():
+    pts = np.concatenate([ground_points(1.2, tilt_deg=5.0, n=3000), wall_points(6.0, 1500)])
+    fits = [ransac_plane(pts, 0.05, 200, np.random.default_rng(0)) for _ in range(20)]
+    n, d, inliers = fits[0]
+    t = np.radians(5.0)
+    assert abs(n @ np.array([0.0, -np.cos(t), -np.sin(t)])) > 0.9999        # the ground, not the wall
+    assert abs(abs(d) - 1.2) < 0.01 and 2900 < len(inliers) < 3200    # + wall points within 5 cm of it
+    for other in fits[1:]:                                                  # 20 calls, one answer
+        np.testing.assert_array_equal(other[0], n)
+        np.testing.assert_array_equal(other[2], inliers)
 
 
 def test_tilted_plane_is_rejected():

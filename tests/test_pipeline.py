@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from arborsplat_ti.backend import select_backend
 from arborsplat_ti.data.formats import stamp_name
@@ -117,19 +118,16 @@ def test_resume_after_ctrl_c_matches_uninterrupted_run(sequence, full_run, tmp_p
     assert 3 <= done < full_run[1]["n_keyframes_train"]
     res = map_cli(sequence, "--out", out, "--steps-per-keyframe", STEPS, "--quiet", "--resume")
     assert res.returncode == 0, res.stderr[-3000:]
-    # The resumed run maps the same keyframes and ends with a map of the same size and quality.
-    # Bit-identical maps are NOT asserted: two runs of the same command (uninterrupted ones too)
-    # can differ in the 4th decimal from the first keyframe on when the machine is loaded
-    # (source not yet found; TI_CPU_MAX_NUM_THREADS=1 and one KISS-ICP thread are not enough).
+    # The deterministic mode repeats itself bit for bit (one Taichi and one KISS-ICP thread, the
+    # seeded numpy RANSAC of the ground plane), so the resumed map is the uninterrupted one.
     a, _ = read_map_ply(full_run[0] / "map.ply")
     b, _ = read_map_ply(out / "map.ply")
-    assert abs(len(a) - len(b)) <= 0.02 * len(a)
+    for name in a.fields:
+        assert torch.equal(a.fields[name], b.fields[name]), name
     m = json.loads((out / "metrics.json").read_text())
-    f = full_run[1]
-    assert m["n_keyframes_train"] == f["n_keyframes_train"] and m["n_keyframes_val"] == f["n_keyframes_val"]
-    assert m["ate_train_m"] == pytest.approx(f["ate_train_m"], abs=1e-3)
-    assert m["psnr_train_db"] == pytest.approx(f["psnr_train_db"], abs=0.3)
-    assert m["miou_tv"] == pytest.approx(f["miou_tv"], abs=0.03)
+    for key in ("n_keyframes_train", "n_keyframes_val", "ate_train_m", "ate_val_m", "psnr_train_db", "miou_tv",
+                "miou_ho", "cloud_struct_miou_fused", "n_gaussians"):
+        assert m[key] == full_run[1][key], key
 
 
 def test_empty_sequence_folder(tmp_path):

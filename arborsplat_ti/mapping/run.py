@@ -14,8 +14,8 @@ the argmax of the semantic channels, sky where the accumulated opacity is below 
 
 Run folder: map.ply (every Gaussian), metrics.json, checkpoint.pt (after every
 `checkpoint_every` keyframes; `resume=True` continues from it and, with the fixed schedule, gives
-the same map as an uninterrupted run whenever the semantic targets are reproducible: the ground
-plane's Open3D RANSAC is multi-threaded and may differ between runs unless pinned to one thread).
+the same map as an uninterrupted run: the targets are reproducible, the ground plane's RANSAC
+being seeded).
 """
 from __future__ import annotations
 

@@ -1,7 +1,9 @@
 """Ground plane of a keyframe from its stereo points (paper Sec. III-A, values Sec. IV-D).
 
-A plane is fitted by RANSAC (Open3D `segment_plane`, seeded, so the same points give the same
-plane) to the keyframe's stereo points in the camera frame, optionally only those below the
+A plane is fitted by RANSAC (`ransac_plane`: seeded, so the same points give the same plane;
+Open3D's `segment_plane` is not repeatable even when seeded and single-threaded, 2-3 distinct
+planes in 20 calls measured with open3d 0.20, cf. isl-org/Open3D#7270, and the deterministic mode
+needs it to be) to the keyframe's stereo points in the camera frame, optionally only those below the
 camera and within a range. Its normal is turned to point up (towards the camera side); the tilt
 is the angle between that normal and the camera's up direction (default -y of the OpenCV axes,
 or the robot's z axis seen from the camera, `camera_up`), and the camera height is the distance
@@ -25,12 +27,36 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
 
 from ..data.calibration import CameraCalibration
 from ..types import GroundPlane
 
 OPENCV_UP = np.array([0.0, -1.0, 0.0])
+
+
+def ransac_plane(points: np.ndarray, threshold_m: float, iterations: int, rng: np.random.Generator,
+                 chunk: int = 64) -> tuple[np.ndarray, float, np.ndarray] | None:
+    """RANSAC plane n.x + d = 0 through (N, 3) points: `iterations` random 3-point samples, the one
+    with the most points within `threshold_m` wins, then a least-squares refit (SVD) on its
+    inliers. Returns (unit normal (3,), d, inlier indices) or None without a valid sample."""
+    n_pts = len(points)
+    samples = np.stack([rng.choice(n_pts, 3, replace=False) for _ in range(iterations)])
+    a, b, c = (points[samples[:, k]] for k in range(3))
+    normals = np.cross(b - a, c - a)
+    norms = np.linalg.norm(normals, axis=1)
+    ok = norms > 1e-12
+    if not ok.any():
+        return None
+    normals, a = normals[ok] / norms[ok, None], a[ok]
+    ds = -np.einsum("ij,ij->i", normals, a)
+    counts = np.concatenate([(np.abs(points @ normals[i:i + chunk].T + ds[i:i + chunk]) <= threshold_m).sum(0)
+                             for i in range(0, len(normals), chunk)])
+    best = int(np.argmax(counts))                                   # first of the ties: repeatable
+    inliers = np.nonzero(np.abs(points @ normals[best] + ds[best]) <= threshold_m)[0]
+    centre = points[inliers].mean(axis=0)
+    normal = np.linalg.svd(points[inliers] - centre, full_matrices=False)[2][2]
+    d = -float(normal @ centre)
+    return normal, d, np.nonzero(np.abs(points @ normal + d) <= threshold_m)[0]
 
 
 @dataclass
@@ -115,15 +141,10 @@ class GroundPlaneTracker:
         cfg = self.cfg
         if len(points) < max(3, cfg.min_inliers):
             return None
-        o3d.utility.random.seed(cfg.seed)
-        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-        model, inliers = cloud.segment_plane(cfg.distance_threshold_m, 3, cfg.ransac_iterations)
-        n = np.asarray(model[:3], np.float64)
-        d = float(model[3])
-        norm = np.linalg.norm(n)
-        if not np.isfinite(norm) or norm < 1e-9:
+        fit = ransac_plane(points, cfg.distance_threshold_m, cfg.ransac_iterations, np.random.default_rng(cfg.seed))
+        if fit is None:
             return None
-        n, d = n / norm, d / norm
+        n, d, inliers = fit
         if n @ self.up < 0:
             n, d = -n, -d
         return PlaneCandidate(n, d, self._tilt_deg(n), np.asarray(inliers, np.int64))
