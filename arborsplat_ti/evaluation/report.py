@@ -2,7 +2,8 @@
 
 - `trajectories.png`: top-down trajectories (estimate aligned to the ground truth, SE(3)) over the
   semantic cloud, the highest voxel per 0.1 m cell drawn, as in the paper's Fig. 3;
-- `views.png`: a grid of sample views: image, render, target labels, rendered semantics;
+- `views.png`: a grid of sample views: image, render of the final map, the reference labels the
+  semantics are scored against, rendered semantics of the final map;
 - `iou.png`: per-class IoU bars, training views and held-out frames.
 Pictures are written next to the report and linked from it; every file is written atomically.
 """
@@ -85,7 +86,7 @@ def plot_trajectories(path: Path, trajectories: dict[str, tuple[np.ndarray, np.n
 
 
 def plot_views(path: Path, views: list[SampleView]) -> None:
-    cols = ("image", "render", "target labels", "rendered semantics")
+    cols = ("image", "render (final map)", "reference labels", "rendered semantics (final map)")
     fig, axes = plt.subplots(len(views), 4, figsize=(13, 2.3 * len(views)), squeeze=False)
     for r, v in enumerate(views):
         panels = (v.image, v.render,
