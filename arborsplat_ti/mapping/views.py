@@ -9,7 +9,9 @@ stereo points and LiDAR returns that project into sky are discarded, as are poin
 `max_stereo_depth_m` (stereo; its error grows with the square of depth) or `max_point_depth_m`
 (LiDAR). A LiDAR return is also dropped where it lies behind the stereo surface of its
 pixel (`max(5 %, 0.1 m)`): the LiDAR sits elsewhere on the robot and sees surfaces the camera does
-not. The keyframe's points decide the active set (their 0.1 m voxels) and feed seeding.
+not. The keyframe's points decide the active set (their 0.1 m voxels; with
+`MapperConfig.activate_visible` also `VisibleSpace`, from the stereo depth and the sky) and feed
+seeding.
 """
 from __future__ import annotations
 
