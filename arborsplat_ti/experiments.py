@@ -22,6 +22,7 @@ from typing import Callable
 
 from .config import RunConfig
 from .data.formats import atomic_write_text, read_yaml
+from .evaluation.semantic import format_metric
 from .pipeline import RunOptions, run_pipeline
 from .sim.generate import generate
 from .sim.presets import PRESETS
@@ -44,12 +45,6 @@ def _value(metrics: dict, key) -> float | None:
 def _mean(values: list[float | None]) -> float | None:
     vals = [v for v in values if v is not None]
     return statistics.fmean(vals) if vals else None
-
-
-def _fmt(v: float | None, signed: bool = False) -> str:
-    if v is None:
-        return "—"
-    return f"{v:+.3f}" if signed else f"{v:.3f}"
 
 
 def ensure_sequence(data_root: Path, preset: str, frames: int, val_frames: int, width: int, height: int) -> Path:
@@ -83,12 +78,12 @@ def ablation_table(by_variant: dict[str, list[dict]]) -> str:
     full = by_variant.get("full", [])
     base = {c: _mean([_value(m, key) for m in full]) for c, key in ABLATION_COLUMNS}
     if full:
-        lines.append("| full | " + " | ".join(_fmt(base[c]) for c, _ in ABLATION_COLUMNS) + f" | {len(full)} |")
+        lines.append("| full | " + " | ".join(format_metric(base[c]) for c, _ in ABLATION_COLUMNS) + f" | {len(full)} |")
         if len(full) > 1:
             sd = []
             for _, key in ABLATION_COLUMNS:
                 vals = [v for v in (_value(m, key) for m in full) if v is not None]
-                sd.append(_fmt(statistics.stdev(vals)) if len(vals) > 1 else "—")
+                sd.append(format_metric(statistics.stdev(vals)) if len(vals) > 1 else "—")
             lines.append("| sd | " + " | ".join(sd) + " | |")
     for variant, runs in by_variant.items():
         if variant == "full":
@@ -96,7 +91,7 @@ def ablation_table(by_variant: dict[str, list[dict]]) -> str:
         cells = []
         for c, key in ABLATION_COLUMNS:
             v = _mean([_value(m, key) for m in runs])
-            cells.append(_fmt(None if v is None or base[c] is None else v - base[c], signed=True))
+            cells.append(format_metric(None if v is None or base[c] is None else v - base[c], signed=True))
         lines.append(f"| {variant} (Δ to full) | " + " | ".join(cells) + f" | {len(runs)} |")
     return "\n".join(lines)
 
@@ -105,7 +100,7 @@ def preset_table(by_preset: dict[str, list[dict]]) -> str:
     lines = ["| sequence | " + " | ".join(c for c, _ in PRESET_COLUMNS) + " | runs |",
              "|" + "---|" * (len(PRESET_COLUMNS) + 2)]
     for preset, runs in by_preset.items():
-        cells = [_fmt(_mean([_value(m, key) for m in runs])) for _, key in PRESET_COLUMNS]
+        cells = [format_metric(_mean([_value(m, key) for m in runs])) for _, key in PRESET_COLUMNS]
         lines.append(f"| {preset} | " + " | ".join(cells) + f" | {len(runs)} |")
     return "\n".join(lines)
 

@@ -6,7 +6,7 @@ import pytest
 
 from arborsplat_ti.classes import CANOPY, FRUIT, GROUND, IGNORE, SKY, TRELLIS, TRUNK
 from arborsplat_ti.evaluation.semantic import (
-    ConfusionMatrix, confusion, resize_labels, structural_miou, tree_miou,
+    ConfusionMatrix, confusion, format_metric, resize_labels, structural_miou, tree_miou,
 )
 
 
@@ -78,3 +78,8 @@ def test_resize_labels_samples_pixel_centres():
     assert set(np.unique(small)) <= set(np.unique(lab))   # ids are never blended
     big = resize_labels(np.array([[1, 2], [3, 4]], np.uint8), 4, 4)
     np.testing.assert_array_equal(big, [[1, 1, 2, 2], [1, 1, 2, 2], [3, 3, 4, 4], [3, 3, 4, 4]])
+
+
+def test_format_metric():
+    assert [format_metric(v) for v in (0.61234, None, float("nan"), 20)] == ["0.612", "—", "—", "20"]
+    assert format_metric(-0.0045, signed=True) == "-0.004" and format_metric(0.012, signed=True) == "+0.012"

@@ -27,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from arborsplat_ti.classes import CLASS_NAMES, STRUCTURAL_CLASSES  # noqa: E402
 from arborsplat_ti.data.reader import open_sequence  # noqa: E402
+from arborsplat_ti.evaluation.semantic import format_metric  # noqa: E402
 from arborsplat_ti.fusion import FusionConfig, fuse_sequence  # noqa: E402
 from arborsplat_ti.segmentation import for_species  # noqa: E402
 
@@ -65,9 +66,6 @@ def main(argv=None) -> int:
         m = fuse_sequence(sequence, args.out, cfg, for_species(species), threads=args.threads,
                           score_radius_m=args.score_radius_m, progress=progress)
 
-    def fmt(x):
-        return "-" if x is None else f"{x:.3f}"
-
     table = Table(title=f"{args.sequence.name}: semantic cloud of {m['keyframes_fused']} keyframes "
                         f"(coverage naive {100 * m['coverage_naive']:.1f} %, fused {100 * m['coverage_fused']:.1f} %)")
     table.add_column("cloud")
@@ -76,15 +74,15 @@ def main(argv=None) -> int:
     table.add_column("struct. mIoU", justify="right")
     for name in ("naive", "fused"):
         iou = m[f"cloud_iou_{name}"]
-        table.add_row(name, *(fmt(iou[CLASS_NAMES[c]]) for c in STRUCTURAL_CLASSES),
-                      fmt(m[f"cloud_struct_miou_{name}"]))
+        table.add_row(name, *(format_metric(iou[CLASS_NAMES[c]]) for c in STRUCTURAL_CLASSES),
+                      format_metric(m[f"cloud_struct_miou_{name}"]))
     console.print(table)
-    console.print(f"one pixel per voxel centre: struct. mIoU naive {fmt(m['cloud_struct_miou_naive_point'])}, "
-                  f"fused {fmt(m['cloud_struct_miou_fused_point'])} (coverage {100 * m['coverage_fused_point']:.1f} %)")
+    console.print(f"one pixel per voxel centre: struct. mIoU naive {format_metric(m['cloud_struct_miou_naive_point'])}, "
+                  f"fused {format_metric(m['cloud_struct_miou_fused_point'])} (coverage {100 * m['coverage_fused_point']:.1f} %)")
     t = m["fusion_ms_per_keyframe"]
     obs = m["fused_observations_per_voxel"]
-    console.print(f"fusion: {m['voxels_fused']} voxels ({fmt(obs['mean'])} observations each on average, "
-                  f"{fmt(obs['single_share'])} of them seen once), {m['overshoot_discarded']} of {m['trunk_observations']} "
+    console.print(f"fusion: {m['voxels_fused']} voxels ({format_metric(obs['mean'])} observations each on average, "
+                  f"{format_metric(obs['single_share'])} of them seen once), {m['overshoot_discarded']} of {m['trunk_observations']} "
                   f"trunk observations gated, {m['height_gate']['relabelled']} voxels height-gated; "
                   f"{t['median']:.0f} ms per keyframe (median, max {t['max']:.0f} ms)")
     console.print(f"wrote {args.out}/semantic_cloud.ply, semantic_cloud_naive.ply, cloud_metrics.json")

@@ -27,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from arborsplat_ti.classes import CLASS_NAMES  # noqa: E402
 from arborsplat_ti.data.formats import DatasetError  # noqa: E402
 from arborsplat_ti.data.reader import open_sequence  # noqa: E402
+from arborsplat_ti.evaluation.semantic import format_metric  # noqa: E402
 from arborsplat_ti.segmentation import (  # noqa: E402
     SegmenterUnavailable, for_species, label_sequence, make_segmenter,
 )
@@ -77,9 +78,6 @@ def main(argv=None) -> int:
     except (DatasetError, SegmenterUnavailable) as exc:
         raise SystemExit(f"error: {exc}") from None
 
-    def fmt(x):
-        return "-" if x is None else f"{x:.3f}"
-
     table = Table(title=f"{args.sequence.name} {args.traversal}: {report['keyframes']} keyframes, "
                         f"IoU vs ground truth at {cfg.label_width}x{cfg.label_height}")
     table.add_column("labels")
@@ -88,10 +86,10 @@ def main(argv=None) -> int:
     table.add_column("mIoU", justify="right")
     for kind in ("raw", "corrected"):
         iou = report[f"iou_{kind}"]
-        table.add_row(kind, *(fmt(iou[n]) for n in CLASS_NAMES), fmt(report[f"miou_{kind}"]))
+        table.add_row(kind, *(format_metric(iou[n]) for n in CLASS_NAMES), format_metric(report[f"miou_{kind}"]))
     console.print(table)
     console.print(f"planes: {report['plane_status']}")
-    print(f"miou_raw {fmt(report['miou_raw'])}  miou_corrected {fmt(report['miou_corrected'])}")
+    print(f"miou_raw {format_metric(report['miou_raw'])}  miou_corrected {format_metric(report['miou_corrected'])}")
     console.print(f"wrote {args.out}/<stamp>.png and {args.out}/labels.json")
     return 0
 

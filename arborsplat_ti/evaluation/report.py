@@ -21,6 +21,7 @@ import numpy as np  # noqa: E402
 
 from ..classes import CLASS_COLORS, CLASS_NAMES, colorize  # noqa: E402
 from ..data.formats import atomic_write_bytes, atomic_write_text  # noqa: E402
+from .semantic import format_metric  # noqa: E402
 from .trajectory import absolute_trajectory_error  # noqa: E402
 
 
@@ -121,13 +122,6 @@ def plot_iou(path: Path, iou_sets: dict[str, dict[str, float]]) -> None:
     _save_figure(fig, path)
 
 
-def _fmt(v) -> str:
-    if v is None:
-        return "—"
-    if isinstance(v, float):
-        return "—" if np.isnan(v) else f"{v:.3f}"
-    return str(v)
-
 
 def metrics_tables(m: dict) -> str:
     """The markdown tables of a metrics.json dict (absent keys print as —)."""
@@ -140,17 +134,17 @@ def metrics_tables(m: dict) -> str:
         ("tree mIoU", "tree_miou_tv", "tree_miou_ho"),
     ]
     out = ["| metric | training | validation / held-out |", "|---|---|---|"]
-    out += [f"| {name} | {_fmt(m.get(a))} | {_fmt(m.get(b))} |" for name, a, b in rows]
+    out += [f"| {name} | {format_metric(m.get(a))} | {format_metric(m.get(b))} |" for name, a, b in rows]
     out += ["", "| class | IoU training views | IoU held-out |", "|---|---|---|"]
     tv, ho = m.get("iou_tv") or {}, m.get("iou_ho") or {}
-    out += [f"| {c} | {_fmt(tv.get(c))} | {_fmt(ho.get(c))} |" for c in CLASS_NAMES]
+    out += [f"| {c} | {format_metric(tv.get(c))} | {format_metric(ho.get(c))} |" for c in CLASS_NAMES]
     out += ["", "| semantic point cloud | structural mIoU |", "|---|---|",
-            f"| naive first-view transfer | {_fmt(m.get('cloud_struct_miou_naive'))} |",
-            f"| fused (gates + voting) | {_fmt(m.get('cloud_struct_miou_fused'))} |",
+            f"| naive first-view transfer | {format_metric(m.get('cloud_struct_miou_naive'))} |",
+            f"| fused (gates + voting) | {format_metric(m.get('cloud_struct_miou_fused'))} |",
             "", "| run | value |", "|---|---|"]
     for key in ("n_keyframes_train", "n_keyframes_val", "n_gaussians", "max_active_gaussians",
                 "steps_per_keyframe_median", "wall_s"):
-        out.append(f"| {key} | {_fmt(m.get(key))} |")
+        out.append(f"| {key} | {format_metric(m.get(key))} |")
     return "\n".join(out)
 
 

@@ -131,3 +131,13 @@ def resize_labels(labels: np.ndarray, width: int, height: int) -> np.ndarray:
 
 def _json_float(x: float) -> float | None:
     return None if not np.isfinite(x) else round(float(x), 6)
+
+
+def format_metric(v, signed: bool = False) -> str:
+    """A metric for tables and the console: floats to 3 decimals (with a sign if `signed`), "—" for
+    a missing value (None or NaN), anything else as str (counts)."""
+    if v is None or (isinstance(v, float) and np.isnan(v)):
+        return "—"
+    if isinstance(v, float):
+        return f"{v:+.3f}" if signed else f"{v:.3f}"
+    return str(v)
