@@ -123,9 +123,18 @@ def test_visible_space_activates_what_the_keyframe_sees():
                "sem_logits": torch.zeros(n, 6)})
     store.activate(torch.tensor([[100.0, 100.0, 100.0]]))             # all dormant
     assert store.n_active == 0
-    store.activate(points[[2]], space.contains)                        # the hidden one by its voxel
+    store.activate(points[[2]], space)                                 # the hidden one by its voxel
     assert sorted(store.active_ids.tolist()) == [0, 1, 2, 3]
     assert store.n_active + store.n_dormant == n
+    # only dormant blocks that meet the view frustum's box are tested for visibility
+    lo, hi = space.world_box()
+    assert np.all(lo <= points[[0, 1, 3]].numpy().min(0)) and np.all(points[[0, 1, 3]].numpy().max(0) <= hi)
+    store.activate(torch.zeros((0, 3)))                                # all dormant again
+    n_blocks = len(store.blocks)
+    assert n_blocks >= 2 and store.activate(torch.zeros((0, 3)), space).blocks_tested == n_blocks
+    shifted = VisibleSpace(torch.tensor([[1.0, 0, 0, -100], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]), K,
+                           surface, near_m=0.01, far_m=20.0)          # a camera 100 m away
+    assert store.activate(torch.zeros((0, 3)), shifted).blocks_tested == 0
 
 
 def test_a_gaussian_moved_out_and_back_optimizes_as_if_it_never_left():

@@ -7,9 +7,9 @@ K = (d+1)^2 - 1 for SH degree d, sem_logits (N, C) with C = 6.
 Active/dormant split (paper Sec. III-B, after AgriGS-SLAM, fixed 0.1 m voxels): after each keyframe
 arrives, `activate(points_world)` keeps active only the Gaussians whose mean shares a voxel with the
 keyframe's stereo points; the others go dormant, and dormant ones in those voxels come back.
-Voxel keys and the membership test are Taichi kernels (kernels/voxel_hash.py). With a `seen` test
-(`MapperConfig.activate_visible`, views.VisibleSpace) the Gaussians the keyframe sees, in front of
-or at its observed surface or against its sky, are active too (every dormant block is tested).
+Voxel keys and the membership test are Taichi kernels (kernels/voxel_hash.py). With a visible
+space (`MapperConfig.activate_visible`, views.VisibleSpace) the Gaussians the keyframe sees, in
+front of or at its observed surface or against its sky, are active too.
 
 Nothing is lost, duplicated or altered by a move: each Gaussian carries a persistent id, its
 parameters and its two Adam moments (exp_avg, exp_avg_sq) travel with it bit for bit, and the
@@ -18,7 +18,8 @@ not per row, so a Gaussian that comes back resumes its moments under the running
 rows added by 3DGS densification join with zero moments under it).
 
 The dormant set is a list of blocks, one per deactivation, each with the voxel-index bounding box of
-its means. A keyframe tests only blocks whose box meets its own; a block with returning rows is
+its means. A keyframe tests only blocks whose box meets its own (its points' box, or its view
+frustum's box for the visible-space test); a block with returning rows is
 rewritten without them, others are not touched. So a swap costs memory and time in proportion to
 what moves and what is near, and dormant size is bounded by host memory alone (no whole-set copies).
 
@@ -30,7 +31,7 @@ semantic logits change only while their Gaussian is active and visible (paper Se
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -39,6 +40,9 @@ from kernels.voxel_hash import VoxelTable, voxel_keys
 
 from ..classes import NUM_CLASSES
 from .sh import num_rest
+
+if TYPE_CHECKING:
+    from .views import VisibleSpace
 
 FIELDS = ("means", "log_scales", "quats", "opacity_logits", "sh_dc", "sh_rest", "sem_logits")
 
@@ -244,10 +248,9 @@ class GaussianStore:
     # ------------------------------------------------------------------------------------------
     # Active / dormant swap
     # ------------------------------------------------------------------------------------------
-    def activate(self, points_world: torch.Tensor, seen: Callable[[torch.Tensor], torch.Tensor] | None = None
-                 ) -> SwapStats:
+    def activate(self, points_world: torch.Tensor, visible: VisibleSpace | None = None) -> SwapStats:
         """Keep active exactly the Gaussians sharing a voxel with `points_world` (M, 3) or, when
-        `seen` is given ((N, 3) means -> (N,) bool, e.g. `VisibleSpace.contains`), seen by the keyframe.
+        `visible` is given, seen by the keyframe (`VisibleSpace.contains`).
 
         Active ones outside those go dormant (one new host block), dormant ones inside come back
         (appended to the active set, in block order). The active cap does not limit this: it
@@ -258,29 +261,31 @@ class GaussianStore:
         stats = SwapStats()
         pkeys = torch.unique(voxel_keys(pts, vs)) if pts.shape[0] else torch.zeros(0, dtype=torch.int64, device=self.device)
         table = VoxelTable(pkeys)
-
-        def selected(keys: torch.Tensor, means: torch.Tensor) -> torch.Tensor:
-            hit = table.contains(keys)
-            return hit if seen is None else hit | seen(means)
-
         rows = self.active_rows()
         akeys = voxel_keys(rows.fields["means"], vs)
-        keep = selected(akeys, rows.fields["means"])
+        keep = table.contains(akeys)
+        if visible is not None:
+            keep |= visible.contains(rows.fields["means"])
         stats.kept = int(keep.sum())
         stats.deactivated = self.n_active - stats.kept
+        # voxel-index boxes a block must meet to hold returning rows: the points', the view's
+        boxes = []
+        if pts.shape[0]:
+            pvox = torch.floor(pts.double() / vs).to(torch.int64)
+            boxes.append(("points", pvox.min(0).values.cpu().numpy(), pvox.max(0).values.cpu().numpy()))
+        if visible is not None:
+            lo_m, hi_m = visible.world_box()
+            boxes.append(("view", np.floor(lo_m / vs).astype(np.int64), np.floor(hi_m / vs).astype(np.int64)))
         returning: list[Rows] = []
-        if (pts.shape[0] or seen is not None) and self.blocks:
-            if pts.shape[0]:
-                pvox = torch.floor(pts.double() / vs).to(torch.int64)
-                plo, phi = pvox.min(0).values.cpu().numpy(), pvox.max(0).values.cpu().numpy()
+        if boxes and self.blocks:
             blocks = []
             for b in self.blocks:
-                near_points = pts.shape[0] > 0 and (b.hi >= plo).all() and (b.lo <= phi).all()
-                if near_points or seen is not None:
+                met = {name for name, lo, hi in boxes if (b.hi >= lo).all() and (b.lo <= hi).all()}
+                if met:
                     stats.blocks_tested += 1
-                    back = table.contains(b.keys) if near_points else torch.zeros(len(b.keys), dtype=torch.bool)
-                    if seen is not None:
-                        back |= seen(b.rows.fields["means"]).cpu()
+                    back = table.contains(b.keys) if "points" in met else torch.zeros(len(b.keys), dtype=torch.bool)
+                    if "view" in met:
+                        back |= visible.contains(b.rows.fields["means"]).cpu()
                     if back.any():
                         returning.append(b.rows.select(back))
                         stay = ~back

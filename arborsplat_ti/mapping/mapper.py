@@ -88,8 +88,7 @@ class Mapper:
         else optimize until it returns True (checked after each step; at least one step)."""
         t = {}
         t0 = time.perf_counter()
-        seen = view.visible.contains if view.visible is not None else None
-        swap = self.store.activate(view.points_world, seen)           # 5. active/dormant swap by 0.1 m voxels
+        swap = self.store.activate(view.points_world, view.visible)   # 5. active/dormant swap by 0.1 m voxels
         t["activate"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         seeded = seed_gaussians(self.store, view, self.cfg)           # new Gaussians in voxels no active one holds

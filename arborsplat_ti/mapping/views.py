@@ -58,6 +58,18 @@ class VisibleSpace:
         limit = surface + torch.clamp_min(self.margin_rel * surface, self.margin_m)
         return ok & (surface > 0) & (z <= limit)
 
+    def world_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) world-axis box [m] holding every point `contains` can accept: the box of the
+        view frustum's vertices (camera centre and the four far-plane corners)."""
+        h, w = self.surface_m.shape
+        K = self.K.double().cpu().numpy()
+        corners = np.array([[0, 0], [w, 0], [0, h], [w, h]], np.float64)
+        cam = np.column_stack([(corners[:, 0] - K[0, 2]) / K[0, 0], (corners[:, 1] - K[1, 2]) / K[1, 1],
+                               np.ones(4)]) * self.far_m
+        T_world_cam = invert(self.viewmat.double().cpu().numpy())
+        pts = np.vstack([np.zeros((1, 3)), cam]) @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
+        return pts.min(axis=0), pts.max(axis=0)
+
 
 @dataclass
 class KeyframeView:
