@@ -56,6 +56,7 @@ from .config import RunConfig
 from .configtree import to_dict
 from .data.formats import DatasetError, atomic_write_text
 from .data.reader import Sequence, Traversal, open_sequence
+from .evaluation.perceptual import Lpips, load_lpips
 from .evaluation.trajectory import write_tum
 from .fusion.helper import FusionHelper, FusionHelperError
 from .fusion.records import FusionInput
@@ -207,12 +208,14 @@ def _pose_at_fn(trav: Traversal, odo: LidarOdometry | None, anchor_of: Callable[
 # The mapper with the training-view scores the evaluation needs
 # ----------------------------------------------------------------------------------------------
 class ScoredMapper(Mapper):
-    """`Mapper` that also keeps, for the keyframe just optimised, the SSIM of its render against
-    the photometric target and the render itself (both right after the last step, before
-    refinement, like the mapper's PSNR and labels)."""
+    """`Mapper` that also keeps, for the keyframe just optimised, the SSIM (and LPIPS, when its
+    weights are here) of its render against the photometric target and the render itself (right
+    after the last step, before refinement, like the mapper's PSNR and labels)."""
 
     last_ssim: float = float("nan")
+    last_lpips: float | None = None
     last_render: np.ndarray | None = None
+    lpips: Lpips | None = None
 
     @torch.no_grad()
     def evaluate(self, view):
@@ -222,6 +225,7 @@ class ScoredMapper(Mapper):
         else:
             color = torch.zeros_like(view.image)
         self.last_ssim = float(ssim(color, view.image, self.window))
+        self.last_lpips = self.lpips(color, view.image) if self.lpips is not None else None
         self.last_render = (color.cpu().numpy() * 255).astype(np.uint8)
         return psnr, labels
 
@@ -299,6 +303,8 @@ def run_pipeline(sequence, out_dir, cfg: RunConfig | None = None, opts: RunOptio
 
     hp_cfg = cfg.height_prior_config(species)
     mapper = ScoredMapper(mcfg, opts.device)
+    mapper.lpips, lpips_status = load_lpips(opts.device)
+    log.info("LPIPS: %s", lpips_status)
     score = MappingScore()
     torch.manual_seed(mcfg.seed)
     extra: list[dict] = []       # per training keyframe: ssim, main-process seconds
@@ -388,6 +394,7 @@ def run_pipeline(sequence, out_dir, cfg: RunConfig | None = None, opts: RunOptio
                     score.add(result, view.gt_labels, view.labels_np)
                     peak = max(peak, result.n_active_peak)
                     extra.append({"ssim": round(mapper.last_ssim, 6),
+                                  "lpips": None if mapper.last_lpips is None else round(mapper.last_lpips, 6),
                                   "main_s": round(time.perf_counter() - t_kf, 4)})
                     recorder.log_keyframe(kf.stamp_ns, name, kf.index, T_world_cam, kf.camera.K, kf.frame.rgb,
                                           mapper.last_render, view.labels_np, result.labels)

@@ -64,6 +64,8 @@ def test_metrics_present_and_sane(full_run):
     assert 0 <= m["ate_train_m"] < 0.5 and 0 <= m["ate_val_m"] < 1.0
     assert 8 < m["psnr_train_db"] < 40 and 5 < m["psnr_val_db"] < 40
     assert 0 < m["ssim_train"] <= 1 and 0 < m["ssim_val"] <= 1
+    computed = not m["lpips_status"].startswith("not computed")    # LPIPS only with its weights here
+    assert (m["lpips_train"] is not None) == computed and (m["lpips_val"] is not None) == computed
     for key in ("miou_tv", "miou_ho", "struct_miou_tv", "struct_miou_ho", "cloud_struct_miou_naive",
                 "cloud_struct_miou_fused"):
         assert 0.1 < m[key] <= 1.0, (key, m[key])

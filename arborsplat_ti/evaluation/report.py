@@ -129,6 +129,7 @@ def metrics_tables(m: dict) -> str:
         ("ATE [m]", "ate_train_m", "ate_val_m"),
         ("PSNR [dB]", "psnr_train_db", "psnr_val_db"),
         ("SSIM", "ssim_train", "ssim_val"),
+        ("LPIPS (AlexNet)", "lpips_train", "lpips_val"),
         ("mIoU (6 classes)", "miou_tv", "miou_ho"),
         ("structural mIoU", "struct_miou_tv", "struct_miou_ho"),
         ("tree mIoU", "tree_miou_tv", "tree_miou_ho"),
@@ -162,7 +163,8 @@ def write_report(run_dir: Path, metrics: dict, trajectories: dict[str, tuple[np.
             "alignment without scale, per traversal; PSNR/SSIM over the full image with sky black in "
             "the target; labels = argmax of the rendered semantic channels, opacity < 0.1 → sky; IoU "
             "from one confusion matrix pooled over all evaluated pixels, ignore pixels excluded, "
-            "classes absent from both reference and prediction left out.", "",
+            "classes absent from both reference and prediction left out. LPIPS: "
+            f"{metrics.get('lpips_status', 'not computed')}.", "",
             metrics_tables(metrics), "",
             "## Trajectories", "", "![trajectories](trajectories.png)", ""]
     if views:

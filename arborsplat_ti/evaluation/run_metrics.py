@@ -14,7 +14,8 @@ re-scored without mapping again:
 - the semantic cloud, naive and fused: voxel centres projected into the keyframes of both
   traversals at their estimated camera poses (the map's frame), covered pixels scored against the
   ground-truth labels (`fusion.scoring`), structural mIoU.
-LPIPS is not computed (no weights available locally).
+- LPIPS (AlexNet, `evaluation.perceptual`) beside PSNR/SSIM when its weights are on this machine;
+  `lpips_status` says why it is missing otherwise.
 """
 from __future__ import annotations
 
@@ -34,6 +35,7 @@ from ..mapping.map_io import load_map
 from ..mapping.mapper import psnr_db
 from ..mapping.render import render_pose
 from ..mapping.views import photometric_target
+from .perceptual import load_lpips
 from .report import SampleView, write_report
 from .semantic import ConfusionMatrix, resize_labels
 from .trajectory import absolute_trajectory_error, read_tum
@@ -61,6 +63,11 @@ def _render(store, frame, T_world_cam, mcfg: dict, width: int, height: int):
     return render_pose(store, T_world_cam, cam.K, width, height, near=mcfg["near_m"], far=mcfg["far_m"],
                        alpha_max=mcfg["alpha_max"], eps2d=mcfg["eps2d"], semantics=mcfg["semantics"],
                        opacity_eps=mcfg["opacity_eps"], sky_alpha=mcfg["sky_alpha"])
+
+
+def _mean(values: list[float | None]) -> float | None:
+    """Mean of the values, None if any is missing (a metric not computed for every frame)."""
+    return round(float(np.mean(values)), 5) if values and None not in values else None
 
 
 def _pick(n: int, k: int) -> set[int]:
@@ -98,6 +105,7 @@ def evaluate_run(run_dir, device: str = "cpu", sequence: Sequence | None = None)
     metrics.update({
         "psnr_train_db": round(float(np.mean([r["psnr_db"] for r in tv["records"]])), 4) if tv["records"] else None,
         "ssim_train": round(float(np.mean([e["ssim"] for e in tv["extra"]])), 5) if tv["extra"] else None,
+        "lpips_train": _mean([e.get("lpips") for e in tv["extra"]]),
         "miou_tv": s["miou"], "struct_miou_tv": s["miou_structural"], "tree_miou_tv": s["miou_tree"],
         "iou_tv": s["iou"],
     })
@@ -109,7 +117,8 @@ def evaluate_run(run_dir, device: str = "cpu", sequence: Sequence | None = None)
     store = load_map(run / "map.ply", device=device, voxel_size_m=mcfg["voxel_size_m"])
     window = gaussian_window(mcfg["ssim_window"], mcfg["ssim_sigma"])
     rw, rh, lw, lh = mcfg["render_width"], mcfg["render_height"], mcfg["label_width"], mcfg["label_height"]
-    cm_ho, psnr_val, ssim_val, views = ConfusionMatrix(), [], [], []
+    lpips, metrics["lpips_status"] = load_lpips(device)
+    cm_ho, psnr_val, ssim_val, lpips_val, views = ConfusionMatrix(), [], [], [], []
     for name, trav in seq.traversals.items():
         est_stamps, est_poses = (read_tum(run / f"trajectory_{name}.tum")
                                  if (run / f"trajectory_{name}.tum").is_file() else ([], []))
@@ -131,6 +140,7 @@ def evaluate_run(run_dir, device: str = "cpu", sequence: Sequence | None = None)
             if held_out:
                 psnr_val.append(psnr_db(color, target))
                 ssim_val.append(float(ssim(color, target, window)))
+                lpips_val.append(lpips(color, target) if lpips is not None else None)
                 if gt_small is not None and sem.labels is not None:
                     cm_ho.update(gt_small, sem.labels)
             if k in picks:
@@ -143,6 +153,7 @@ def evaluate_run(run_dir, device: str = "cpu", sequence: Sequence | None = None)
     metrics.update({
         "psnr_val_db": round(float(np.mean(psnr_val)), 4) if psnr_val else None,
         "ssim_val": round(float(np.mean(ssim_val)), 5) if ssim_val else None,
+        "lpips_val": _mean(lpips_val),
         "miou_ho": s["miou"], "struct_miou_ho": s["miou_structural"], "tree_miou_ho": s["miou_tree"],
         "iou_ho": s["iou"],
     })
