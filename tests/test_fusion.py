@@ -16,6 +16,7 @@ from arborsplat_ti.fusion import (
     SemanticCloudPoints, fit_mono_affine, fuse_sequence, height_gate, observation_weights, overshoot_discard,
     project_labels, score_cloud, vote,
 )
+from arborsplat_ti.fusion.cloud import label_depth_samples
 from arborsplat_ti.fusion.voting import VoteGrid
 
 # A camera 1.2 m above the ground looking along world +x (OpenCV axes: x right = world -y,
@@ -71,27 +72,50 @@ def test_observation_weights_confidence_times_range_term():
 
 
 def test_vote_matches_eq5_on_a_hand_computed_example():
-    # Voxel A: two observations p = (ground .6, trunk .4) with w = 1 and 0.5 -> S_A = (.9, .6);
-    # voxel B: ground, w = 2 -> S_B = 2; voxel C: canopy, w = .5 -> S_C = .5.
-    # Totals: ground 2.9, canopy .5, trunk .6 (sum 4) -> pi = (.725, .125, .15).
-    # A: ground .9 / sqrt(.725) = 1.057 < trunk .6 / sqrt(.15) = 1.549 -> trunk (raw argmax: ground).
+    # Voxel A: two keyframes p = (ground .6, trunk .4) at ranges 3 m and 3·sqrt(2) m, w = .6 and
+    # .3 -> S_A = (.54, .36); voxel B: ground at 3 m, w = 1 -> S_B = 1; voxel C: canopy, w = .2.
+    # Totals: ground 1.54, canopy .2, trunk .36 (sum 2.1) -> pi = (.7333, .0952, .1714).
+    # A: ground .54 / sqrt(.7333) = .631 < trunk .36 / sqrt(.1714) = .869 -> trunk (raw argmax: ground).
     grid = VoteGrid(0.1)
     pa = [0, 0.6, 0, 0.4, 0, 0]
-    pts = torch.tensor([[0.05, 0.05, 0.05], [0.07, 0.02, 0.08], [1.05, 0.05, 0.05], [2.05, 0.05, 0.05]],
-                       dtype=torch.float64)
-    probs = torch.tensor([pa, pa, [0, 1, 0, 0, 0, 0], [0, 0, 1, 0, 0, 0]], dtype=torch.float32)
-    grid.add(pts, probs, torch.tensor([1.0, 0.5, 2.0, 0.5]))
+    a = torch.tensor([[0.05, 0.05, 0.05]], dtype=torch.float64)
+    grid.add(torch.cat([a, torch.tensor([[1.05, 0.05, 0.05], [2.05, 0.05, 0.05]], dtype=torch.float64)]),
+             torch.tensor([pa, [0, 1, 0, 0, 0, 0], [0, 0, 0.2, 0, 0, 0]], dtype=torch.float32),
+             torch.tensor([3.0, 3.0, 3.0]))
+    grid.add(a + 0.02, torch.tensor([pa], dtype=torch.float32), torch.tensor([3.0 * 2 ** 0.5]))
     order = torch.argsort(grid.centres[:, 0])
     ev = grid.evidence[order]
+    assert grid.counts[order].tolist() == [2, 1, 1]
     np.testing.assert_allclose(ev.numpy()[:, [GROUND, CANOPY, TRUNK]],
-                               [[0.9, 0, 0.6], [2.0, 0, 0], [0, 0.5, 0]], atol=1e-6)
+                               [[0.54, 0, 0.36], [1.0, 0, 0], [0, 0.04, 0]], atol=1e-6)
     labels, conf, pi = vote(ev, beta=0.5)
-    np.testing.assert_allclose(pi.numpy(), [0, 0.725, 0.125, 0.15, 0, 0], atol=1e-7)
+    np.testing.assert_allclose(pi.numpy(), np.array([0, 1.54, 0.04, 0.36, 0, 0]) / 1.94, atol=1e-7)
     assert labels.tolist() == [TRUNK, GROUND, CANOPY]
     np.testing.assert_allclose(conf.numpy(), [0.4, 1.0, 1.0], atol=1e-6)
     # the class-share correction is what decides voxel A
     assert vote(ev, beta=0.0)[0].tolist() == [GROUND, GROUND, CANOPY]
     assert vote(ev, beta=1.0)[0].tolist() == [TRUNK, GROUND, CANOPY]
+
+
+def test_one_keyframe_is_one_observation_of_a_voxel():
+    # Five samples of one keyframe in a voxel (ground .9 / trunk .1 at 2 m, ground .5 / trunk .5 at
+    # 6 m, ...) are pooled into one observation: the mean posterior, weighted by its peak and the
+    # range term of the mean range; a second keyframe adds a second observation of equal standing.
+    grid = VoteGrid(0.1)
+    pts = torch.tensor([[0.01, 0.02, 0.03], [0.02, 0.04, 0.06], [0.03, 0.06, 0.09],
+                        [0.04, 0.08, 0.01], [0.09, 0.01, 0.02]], dtype=torch.float64)
+    g = [0, 0.9, 0, 0.1, 0, 0]
+    probs = torch.tensor([g, g, g, g, [0, 0.5, 0, 0.5, 0, 0]], dtype=torch.float32)
+    ranges = torch.tensor([2.0, 2.0, 2.0, 2.0, 12.0])
+    assert grid.add(pts, probs, ranges) == (1, 1)
+    mean_p = probs.double().mean(0)
+    w = float(mean_p.max()) * (3.0 / 4.0) ** 2          # mean range 4 m
+    np.testing.assert_allclose(grid.evidence.numpy()[0], w * mean_p.numpy(), rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(grid.mean_positions.numpy()[0], pts.mean(0).numpy(), atol=1e-6)
+    t = torch.tensor([[0.05, 0.05, 0.05]], dtype=torch.float64)
+    assert grid.add(t, torch.tensor([[0, 0, 0, 1.0, 0, 0]]), torch.tensor([2.0])) == (1, 0)
+    assert grid.counts.tolist() == [2]
+    np.testing.assert_allclose(grid.evidence.numpy()[0, TRUNK], w * mean_p[TRUNK].item() + 1.0, rtol=1e-5)
 
 
 def test_keyframe_evidence_uses_pose_pixel_posterior_and_range_weight():
@@ -129,6 +153,39 @@ def test_ignore_pixels_contribute_nothing():
     stats = cloud.update(record(pts, probs, T))
     assert stats.points == 2 and stats.observations == 1
     assert cloud.fused.n == 1 and cloud.naive.n == 1
+
+
+def test_fusion_samples_the_depth_image_at_label_resolution_and_publishes_the_stereo_cloud():
+    # A wall at 4.03 m filling the image (off the voxel faces: float32 points and float64 samples
+    # of a face could take different voxels); the posterior at half resolution (32x24 cells); stereo
+    # points only every 4th pixel (as the dataset's point_cloud), at pixel centres 4a + 2.
+    T = pose()
+    depth = np.full((H, W), 4.03, np.float32)
+    depth[:, :8] = 0.0                                     # no stereo depth on the left border
+    v, u = np.mgrid[2:H:4, 10:W:4]
+    z = depth[v, u]
+    pts = np.stack([(u + 0.5 - K[0, 2]) / K[0, 0] * z, (v + 0.5 - K[1, 2]) / K[1, 1] * z, z], -1).reshape(-1, 3)
+    post = np.zeros((NUM_CLASSES, H // 2, W // 2), np.float32)
+    post[:] = one_hot(TRUNK, 0.8)[:, None, None]
+    rec = FusionInput("train", 0, 0, T, K, W, H, pts.astype(np.float32), post, None, depth)
+    samples = label_depth_samples(rec)
+    assert len(samples) == (H // 2) * (W // 2 - 4)         # one per label cell with depth
+    dist = np.linalg.norm(pts[:, None] - samples[None], axis=2).min(axis=1)
+    assert dist.max() < 1e-6                               # the stereo points are among them
+    cloud = SemanticCloud(FusionConfig(height_gate=False))
+    stats = cloud.update(rec)
+    assert stats.samples == len(samples) and stats.observations == len(pts)
+    naive = cloud.naive_cloud()
+    fused, _ = cloud.fused_cloud()
+    # the vote grid holds evidence off the stereo cloud, the published cloud is the stereo cloud's voxels
+    assert cloud.fused.n > len(fused) == len(naive) == cloud.naive.n
+    np.testing.assert_allclose(fused.xyz, naive.xyz)
+    assert stats.voxel_observations == cloud.fused.n and set(fused.observations.tolist()) == {1}
+    assert (fused.labels == TRUNK).all()
+    # without a depth image the stereo points are the samples
+    bare = SemanticCloud()
+    bare.update(FusionInput("train", 0, 0, T, K, W, H, pts.astype(np.float32), post, None, None))
+    assert bare.fused.n == bare.naive.n
 
 
 # --------------------------------------------------------------------------------------------
@@ -225,6 +282,7 @@ def test_height_gate_applies_at_publication_and_keeps_the_evidence():
     pts = np.concatenate([g, [[0.55, 0.55, 0.35]]])
     probs = np.stack([one_hot(GROUND)] * 12 + [one_hot(TRUNK)])
     cloud.fused.add(torch.from_numpy(pts), torch.from_numpy(probs), torch.ones(len(pts)))
+    cloud.naive.add(torch.from_numpy(pts), torch.from_numpy(probs))
     before = cloud.fused.evidence.clone()
     fused, stats = cloud.fused_cloud()
     assert stats.relabelled == 1 and voxel_label(fused, [0.55, 0.55, 0.35]) == GROUND

@@ -86,29 +86,36 @@ def test_accumulate_kernel_matches_numpy_add_at():
 
 
 def test_vote_grid_matches_a_per_voxel_reference():
+    # Four keyframes; in each, a voxel's samples are pooled into one observation: mean posterior
+    # p, weight max(p) x range term of the mean range, mean position.
     rng = np.random.default_rng(3)
     grid = VoteGrid(0.1)
     ref_ev: dict[tuple, np.ndarray] = {}
-    ref_pts: dict[tuple, list] = {}
+    ref_pos: dict[tuple, list] = {}
     for _ in range(4):
         pts = rng.uniform([-3, -3, 0], [3, 3, 1], (6000, 3)) + np.array([250.0, -120.0, 0.0])
         p = rng.dirichlet(np.ones(6), len(pts)).astype(np.float32)
-        w = rng.uniform(0.1, 1, len(pts)).astype(np.float32)
-        grid.add(torch.from_numpy(pts), torch.from_numpy(p), torch.from_numpy(w))
-        for x, pi, wi in zip(pts, p, w):
-            key = tuple(np.floor(x / 0.1).astype(np.int64))
-            ref_ev[key] = ref_ev.get(key, 0) + wi * pi.astype(np.float64)
-            ref_pts.setdefault(key, []).append(x)
+        r = rng.uniform(1.0, 8.0, len(pts))
+        grid.add(torch.from_numpy(pts), torch.from_numpy(p), torch.from_numpy(r))
+        view: dict[tuple, list] = {}
+        for i, x in enumerate(pts):
+            view.setdefault(tuple(np.floor(x / 0.1).astype(np.int64)), []).append(i)
+        for key, rows in view.items():
+            mp = p[rows].astype(np.float64).mean(axis=0)
+            mr = r[rows].mean()
+            w = mp.max() * (1.0 if mr <= 3.0 else (3.0 / mr) ** 2)
+            ref_ev[key] = ref_ev.get(key, 0) + w * mp
+            ref_pos.setdefault(key, []).append(pts[rows].mean(axis=0))
     assert grid.n == len(ref_ev)
     ijk = unpack_keys(grid.keys).numpy()
     ev = grid.evidence.numpy()
     mean = grid.mean_positions.numpy()
     counts = grid.counts.numpy()
-    for r in range(0, grid.n, 37):
-        key = tuple(ijk[r])
-        np.testing.assert_allclose(ev[r], ref_ev[key], rtol=1e-4, atol=1e-5)
-        np.testing.assert_allclose(mean[r], np.mean(ref_pts[key], axis=0), atol=1e-5)
-        assert counts[r] == len(ref_pts[key])
+    for row in range(0, grid.n, 37):
+        key = tuple(ijk[row])
+        np.testing.assert_allclose(ev[row], ref_ev[key], rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(mean[row], np.mean(ref_pos[key], axis=0), atol=1e-5)
+        assert counts[row] == len(ref_pos[key])
     np.testing.assert_allclose(grid.centres.numpy(), (ijk + 0.5) * 0.1)
 
 

@@ -81,9 +81,9 @@ def main(argv=None) -> int:
                   f"fused {format_metric(m['cloud_struct_miou_fused_point'])} (coverage {100 * m['coverage_fused_point']:.1f} %)")
     t = m["fusion_ms_per_keyframe"]
     obs = m["fused_observations_per_voxel"]
-    console.print(f"fusion: {m['voxels_fused']} voxels ({format_metric(obs['mean'])} observations each on average, "
-                  f"{format_metric(obs['single_share'])} of them seen once), {m['overshoot_discarded']} of {m['trunk_observations']} "
-                  f"trunk observations gated, {m['height_gate']['relabelled']} voxels height-gated; "
+    console.print(f"fusion: {m['voxels_fused']} voxels ({format_metric(obs['mean'])} observing keyframes each on average, "
+                  f"{format_metric(obs['single_share'])} of them seen by one), {m['overshoot_discarded']} of {m['trunk_observations']} "
+                  f"trunk depth samples gated, {m['height_gate']['relabelled']} voxels height-gated; "
                   f"{t['median']:.0f} ms per keyframe (median, max {t['max']:.0f} ms)")
     console.print(f"wrote {args.out}/semantic_cloud.ply, semantic_cloud_naive.ply, cloud_metrics.json")
     return 0

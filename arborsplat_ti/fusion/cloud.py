@@ -2,19 +2,28 @@
 
 `SemanticCloud.update(record)` takes one keyframe (`FusionInput`) and updates both clouds:
 
-1. observations: every stereo point in front of the camera and inside the image is taken to its
-   pixel (floor of its projection with K) and to the label-grid cell covering that pixel (the
-   label grid tiles the image in blocks starting at floor(j·W/w), as the height prior's depth
-   pooling does); its posterior p_i is the keyframe's height-constrained posterior there
-   (renormalised to sum 1); ignore cells (all-zero posterior) give no observation;
-2. naive transfer: each observation's voxel takes argmax p_i if no earlier observation reached
+1. the cloud: the voxels (10 cm) of the keyframes' stereo points. Every stereo point in front
+   of the camera and inside the image is taken to its pixel (floor of its projection with K) and
+   to the label-grid cell covering that pixel (the label grid tiles the image in blocks starting
+   at floor(j·W/w), as the height prior's depth pooling does); its posterior p_i is the
+   keyframe's height-constrained posterior there (renormalised to sum 1); ignore cells
+   (all-zero posterior) give no observation;
+2. naive transfer: each such stereo point's voxel takes argmax p_i if no earlier point reached
    it (`FirstLabelGrid`), ungated;
-3. fused: the overshoot gate drops trunk observations behind the monocular surface (`overshoot`),
-   the rest are accumulated with weights w_i into the vote grid (`voting`, Taichi kernel).
+3. fused: the keyframe's evidence comes from its stereo depth image sampled at the label
+   resolution (`label_depth_samples`: one sample per label cell with valid depth, the cell's
+   first pixel, back-projected through its centre), so every posterior cell with a depth votes,
+   not only the cells the stride-4 point cloud reaches (at 480×300, 4 samples per stereo point,
+   the stereo points among them). The overshoot gate drops trunk samples behind the monocular
+   surface (`overshoot`); the rest are pooled per voxel into one observation of this keyframe and
+   accumulated with weight w_i into the vote grid (`voting.VoteGrid`, Taichi kernel). Without a
+   depth image the stereo points are the samples.
 
-`fused_cloud()` votes (eq. 5) and applies the height gate (eq. 6) at publication time;
-`naive_cloud()` returns the first-view labels. Both are voxel clouds at the same 10 cm grid
-(x y z = voxel centre), so they are scored alike.
+`fused_cloud()` votes (eq. 5) and applies the height gate (eq. 6) at publication time, on the
+voxels of the cloud (those holding a stereo point; evidence elsewhere waits for a stereo point to
+reach its voxel); `naive_cloud()` returns the first-view labels. Both are voxel clouds at the same
+10 cm grid (x y z = voxel centre), on the same voxels but for those whose every sample the
+overshoot gate dropped, so they are scored alike.
 """
 from __future__ import annotations
 
@@ -29,7 +38,7 @@ from .config import FusionConfig
 from .height_gate import HeightGateStats, height_gate
 from .overshoot import fit_mono_affine, overshoot_discard
 from .records import FusionInput, SemanticCloudPoints
-from .voting import FirstLabelGrid, VoteGrid, evidence_share, observation_weights, vote
+from .voting import FirstLabelGrid, VoteGrid, evidence_share, vote
 
 
 @dataclass
@@ -38,12 +47,14 @@ class KeyframeFusionStats:
     index: int
     stamp_ns: int
     points: int             # stereo points received
-    observations: int       # in the image, on a labelled (non-ignore) cell
-    trunk_observations: int
-    overshoot_discarded: int
+    observations: int       # stereo points in the image, on a labelled (non-ignore) cell
+    samples: int            # depth samples on a labelled cell (the fusion's evidence)
+    trunk_observations: int  # samples whose posterior's argmax is trunk
+    overshoot_discarded: int  # of those, dropped by the overshoot gate
     mono_fit: bool          # the overshoot gate had an affine fit for this keyframe
-    fused: int              # observations accumulated into the vote grid
-    new_voxels: int         # fused grid
+    fused: int              # samples accumulated into the vote grid
+    voxel_observations: int  # voxels the kept samples reach (one observation each)
+    new_voxels: int         # vote grid
     new_naive_voxels: int
     seconds: float          # time spent in update()
 
@@ -67,8 +78,9 @@ class KeyframeObservations:
     probs: np.ndarray        # (M, C) float32, rows sum to 1
 
 
-def keyframe_observations(rec: FusionInput) -> KeyframeObservations:
-    pts = np.asarray(rec.stereo_points, np.float64)
+def keyframe_observations(rec: FusionInput, points_cam: np.ndarray | None = None) -> KeyframeObservations:
+    """Observations of `points_cam` ((M, 3) camera frame [m]; default: the stereo points) in keyframe `rec`."""
+    pts = np.asarray(rec.stereo_points if points_cam is None else points_cam, np.float64)
     K = np.asarray(rec.K, np.float64)
     z = pts[:, 2]
     front = np.isfinite(pts).all(axis=1) & (z > 1e-6)
@@ -89,6 +101,23 @@ def keyframe_observations(rec: FusionInput) -> KeyframeObservations:
     return KeyframeObservations(pts[labelled], u[labelled], v[labelled], probs)
 
 
+def label_depth_samples(rec: FusionInput) -> np.ndarray:
+    """(M, 3) camera-frame points [m]: the stereo depth at the label resolution, one per label
+    cell with valid depth (the cell's first pixel, at floor(i·H/h), floor(j·W/w), through its
+    pixel centre); the stereo points when the record has no depth image."""
+    if rec.stereo_depth is None:
+        return np.asarray(rec.stereo_points, np.float64)
+    _, h, w = np.shape(rec.posterior)
+    rows = np.floor(np.arange(h) * (rec.height / h)).astype(np.int64)
+    cols = np.floor(np.arange(w) * (rec.width / w)).astype(np.int64)
+    z = np.asarray(rec.stereo_depth, np.float64)[np.ix_(rows, cols)]
+    valid = np.isfinite(z) & (z > 0)
+    K = np.asarray(rec.K, np.float64)
+    v, u = np.meshgrid(rows, cols, indexing="ij")
+    z, u, v = z[valid], u[valid], v[valid]
+    return np.stack([(u + 0.5 - K[0, 2]) / K[0, 0] * z, (v + 0.5 - K[1, 2]) / K[1, 1] * z, z], axis=1)
+
+
 class SemanticCloud:
     """Naive and fused semantic clouds, updated keyframe by keyframe (in-process; the helper
     process of `helper.py` runs one of these)."""
@@ -96,7 +125,8 @@ class SemanticCloud:
     def __init__(self, cfg: FusionConfig | None = None, device: torch.device | str = "cpu"):
         self.cfg = cfg or FusionConfig()
         self.device = torch.device(device)
-        self.fused = VoteGrid(self.cfg.voxel_size_m, NUM_CLASSES, self.device)
+        self.fused = VoteGrid(self.cfg.voxel_size_m, NUM_CLASSES, self.device, self.cfg.range_ref_m,
+                              self.cfg.range_power)
         self.naive = FirstLabelGrid(self.cfg.voxel_size_m, self.device)
         self.history: list[KeyframeFusionStats] = []
 
@@ -111,13 +141,15 @@ class SemanticCloud:
     def update(self, rec: FusionInput) -> KeyframeFusionStats:
         t0 = time.perf_counter()
         cfg = self.cfg
-        obs = keyframe_observations(rec)
         T = np.asarray(rec.T_world_cam, np.float64)
-        pts_world = torch.from_numpy(obs.points_cam @ T[:3, :3].T + T[:3, 3])
-        probs = torch.from_numpy(obs.probs)
 
-        new_naive = self.naive.add(pts_world, probs)
+        def to_world(points_cam: np.ndarray) -> torch.Tensor:
+            return torch.from_numpy(points_cam @ T[:3, :3].T + T[:3, 3])
 
+        points = keyframe_observations(rec)
+        new_naive = self.naive.add(to_world(points.points_cam), torch.from_numpy(points.probs))
+
+        obs = keyframe_observations(rec, label_depth_samples(rec))
         trunk = obs.probs.argmax(axis=1) == TRUNK
         affine = None
         if cfg.overshoot_gate and rec.mono_inv_depth is not None and rec.stereo_depth is not None:
@@ -128,36 +160,38 @@ class SemanticCloud:
             discard = overshoot_discard(obs.points_cam[:, 2], mono_at, trunk, affine, cfg.overshoot_t_m)
         else:
             discard = np.zeros(len(trunk), bool)
-        keep = torch.from_numpy(~discard)
-        ranges = torch.from_numpy(np.linalg.norm(obs.points_cam, axis=1))
-        weights = observation_weights(probs, ranges, cfg.range_ref_m, cfg.range_power)
-        keep &= weights > 0
-        new_fused = self.fused.add(pts_world[keep], probs[keep], weights[keep])
+        keep = ~discard
+        ranges = torch.from_numpy(np.linalg.norm(obs.points_cam[keep], axis=1))
+        pts_world = to_world(obs.points_cam[keep])
+        reached, new_fused = self.fused.add(pts_world, torch.from_numpy(obs.probs[keep]), ranges)
 
         stats = KeyframeFusionStats(
             traversal=rec.traversal, index=int(rec.index), stamp_ns=int(rec.stamp_ns),
-            points=int(len(rec.stereo_points)), observations=int(len(obs.probs)),
+            points=int(len(rec.stereo_points)), observations=int(len(points.probs)), samples=int(len(obs.probs)),
             trunk_observations=int(trunk.sum()), overshoot_discarded=int(discard.sum()),
-            mono_fit=affine is not None, fused=int(keep.sum()), new_voxels=new_fused,
-            new_naive_voxels=new_naive, seconds=time.perf_counter() - t0,
+            mono_fit=affine is not None, fused=int(keep.sum()), voxel_observations=reached,
+            new_voxels=new_fused, new_naive_voxels=new_naive, seconds=time.perf_counter() - t0,
         )
         self.history.append(stats)
         return stats
 
     def fused_cloud(self) -> tuple[SemanticCloudPoints, HeightGateStats]:
-        """Vote (eq. 5) then height gate (eq. 6): the published fused cloud and the gate's stats."""
+        """Vote (eq. 5) then height gate (eq. 6) on the cloud's voxels (those of the stereo points,
+        in the naive cloud's order): the published fused cloud and the gate's stats."""
         cfg = self.cfg
+        slots = self.fused.slots_of(self.naive.keys)
+        slots = slots[slots >= 0]
         ev = self.fused.evidence
-        labels, _, _ = vote(ev, cfg.beta)
-        labels_np = labels.cpu().numpy().astype(np.uint8)
+        labels, _, _ = vote(ev, cfg.beta)       # π over all accumulated evidence
+        labels_np = labels[slots].cpu().numpy().astype(np.uint8)
         if cfg.height_gate:
-            labels_np, gate = height_gate(self.fused.mean_positions.cpu().numpy(), labels_np,
+            labels_np, gate = height_gate(self.fused.mean_positions[slots].cpu().numpy(), labels_np,
                                           cfg.height_tau_m, cfg.height_cell_m, cfg.height_min_ground)
         else:
             gate = HeightGateStats(0, 0, 0)
-        confidence = evidence_share(ev, torch.from_numpy(labels_np.astype(np.int64))).cpu().numpy()
-        cloud = SemanticCloudPoints(self.fused.centres.cpu().numpy(), labels_np, confidence,
-                                    self.fused.counts.cpu().numpy().copy())
+        confidence = evidence_share(ev[slots], torch.from_numpy(labels_np.astype(np.int64))).cpu().numpy()
+        cloud = SemanticCloudPoints(self.fused.centres[slots].cpu().numpy(), labels_np, confidence,
+                                    self.fused.counts[slots].cpu().numpy().copy())
         return cloud, gate
 
     def naive_cloud(self) -> SemanticCloudPoints:

@@ -144,8 +144,8 @@ def _metrics(seq: Sequence, cfg: FusionConfig, result: FusionResult, total: dict
     update_ms = 1e3 * np.array([h.seconds for h in result.history])
     gated = sum(h.overshoot_discarded for h in result.history)
     trunk = sum(h.trunk_observations for h in result.history)
-    # How much eq. 5 has to vote with: a voxel observed once keeps argmax_c pi_c^-beta p(c) of its
-    # single posterior, so there the fused label differs from naive only through the class shares.
+    # How much eq. 5 has to vote with: observations = keyframes that see a voxel; a voxel seen by
+    # one keyframe keeps argmax_c pi_c^-beta p(c) of its single (pooled) posterior.
     observations = result.fused.observations
     return {
         "sequence": str(seq.root),

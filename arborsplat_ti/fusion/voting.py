@@ -1,13 +1,21 @@
 """Evidence-weighted multi-view voting (paper eq. 5) and the naive first-view transfer.
 
+Observation: the sum of eq. 5 runs over the keyframes i in V(x) that see voxel x, with p_i the
+posterior of keyframe i at x, so one keyframe gives a voxel one observation however many of its
+depth samples fall inside it. `VoteGrid.add` takes one keyframe's samples, pools those of each
+voxel (mean posterior, mean range, mean position) and accumulates one weighted observation per
+voxel. Counting samples instead would let the class that is sampled densely (near ground, at 4 to
+20 samples per voxel and keyframe) outweigh, inside every voxel and in the class shares π below,
+a class that several keyframes agree on.
+
 Observation weight (the paper leaves the form open; ours):
 
     w_i = max_c p_i(c)  ×  range term,   range term = 1 for r <= 3 m, (3 m / r)^2 beyond,
 
-with r the point's distance from the camera centre: the weight grows with segmentation
-confidence (the posterior's peak) and falls with range beyond 3 m like the stereo depth's
-precision falls with distance. Observations on ignore pixels (all-zero posterior) carry nothing
-and are never added.
+with p_i the pooled posterior and r the mean distance [m] of the pooled samples from the camera
+centre: the weight grows with segmentation confidence (the posterior's peak) and falls with range
+beyond 3 m like the stereo depth's precision falls with distance. Samples on ignore pixels
+(all-zero posterior) carry nothing and are never added.
 
 Vote: with S_c(x) = Σ_i w_i p_i(c | x) the evidence of class c in voxel x and
 π_c = Σ_x S_c(x) / Σ_x Σ_c' S_c'(x) its share of all evidence accumulated so far,
@@ -133,39 +141,58 @@ class _SparseGrid:
 
 
 class VoteGrid(_SparseGrid):
-    """Per-voxel class evidence Σ w p, observation count and mean point position (sparse)."""
+    """Per-voxel class evidence Σ_i w_i p_i, number of observing keyframes and mean position (sparse)."""
 
     _columns = ("_evidence", "_offset_sum")
 
     def __init__(self, voxel_size_m: float = 0.1, num_classes: int = NUM_CLASSES,
-                 device: torch.device | str = "cpu"):
+                 device: torch.device | str = "cpu", range_ref_m: float = 3.0, range_power: float = 2.0):
         super().__init__(voxel_size_m, device)
+        self.range_ref_m = float(range_ref_m)
+        self.range_power = float(range_power)
         self._evidence = torch.zeros((0, num_classes), dtype=torch.float32, device=self.device)
         self._offset_sum = torch.zeros((0, 3), dtype=torch.float32, device=self.device)
 
     @property
     def evidence(self) -> torch.Tensor:
-        """(n, C) float32 view of the accumulated Σ w p."""
+        """(n, C) float32 view of the accumulated Σ_i w_i p_i."""
         return self._evidence[: self.n]
 
     @property
     def mean_positions(self) -> torch.Tensor:
-        """(n, 3) float64 mean position of the voxel's accumulated observations."""
+        """(n, 3) float64 position of the voxel's surface: mean over its observations of each
+        keyframe's mean sample position."""
         corner = unpack_keys(self.keys).to(torch.float64) * self.voxel_size
         c = self.counts.clamp_min(1).to(torch.float64)[:, None]
         return corner + self._offset_sum[: self.n].to(torch.float64) / c
 
-    def add(self, points_world: torch.Tensor, probs: torch.Tensor, weights: torch.Tensor) -> int:
-        """Accumulate M observations ((M, 3) world points, (M, C) posteriors, (M,) weights); returns new voxels."""
+    def add(self, points_world: torch.Tensor, probs: torch.Tensor, ranges: torch.Tensor) -> tuple[int, int]:
+        """Accumulate one keyframe's samples ((M, 3) world points, (M, C) posteriors, (M,) ranges
+        [m]) as one observation per voxel they reach. Returns (observations added, new voxels)."""
         if points_world.shape[0] == 0:
-            return 0
+            return 0, 0
         pts = points_world.to(device=self.device, dtype=torch.float64)
         ijk = voxel_indices(pts, self.voxel_size)
-        slots, n0, n1 = self._insert(pack_keys(ijk))
-        offsets = (pts - ijk.to(torch.float64) * self.voxel_size).to(torch.float32)
+        keys, inverse = torch.unique(pack_keys(ijk), return_inverse=True)
+        n_samples = torch.zeros(len(keys), dtype=torch.float64, device=self.device)
+        n_samples.index_add_(0, inverse, torch.ones(len(inverse), dtype=torch.float64, device=self.device))
+
+        def mean(x: torch.Tensor) -> torch.Tensor:
+            out = torch.zeros((len(keys), *x.shape[1:]), dtype=torch.float64, device=self.device)
+            out.index_add_(0, inverse, x.to(device=self.device, dtype=torch.float64))
+            return out / n_samples.view(-1, *([1] * (x.dim() - 1)))
+
+        p = mean(probs)
+        w = observation_weights(p, mean(ranges), self.range_ref_m, self.range_power)
+        offsets = mean(pts - ijk.to(torch.float64) * self.voxel_size)
+        slots, n0, n1 = self._insert(keys)
         accumulate_votes(self._evidence, self._offset_sum, self._counts, slots,
-                         weights.to(torch.float32), probs.to(torch.float32), offsets)
-        return n1 - n0
+                         w.to(torch.float32), p.to(torch.float32), offsets.to(torch.float32))
+        return len(keys), n1 - n0
+
+    def slots_of(self, keys: torch.Tensor) -> torch.Tensor:
+        """(M,) int64 slots of voxel keys, -1 where the grid has no such voxel."""
+        return self.table.lookup(keys).to(torch.int64)
 
 
 class FirstLabelGrid(_SparseGrid):
