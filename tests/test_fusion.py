@@ -397,8 +397,10 @@ def test_helper_reports_a_killed_child_and_a_child_error():
 
 # --------------------------------------------------------------------------------------------
 # A generated orchard, end to end. Whether the fused cloud beats naive transfer on every preset
-# (the paper's claim) is measured by tools/fuse.py, not asserted here: on the current simulator
-# it does not hold with the paper's defaults (issue 6 stays open; see its note).
+# (the paper's claim) is measured by tools/fuse.py and tools/experiments.py at 480x300 (README),
+# not asserted here: on sequences small enough for a test the margin is within its noise
+# (measured on the six presets: -0.009 to +0.044 at 320x200 with 100 frames, +0.0004 to +0.12 at
+# 256x160 with 60 frames).
 # --------------------------------------------------------------------------------------------
 PRESET = "pear_harvesting"
 # 60 train frames (6 m, 7 keyframes) at 256x160: the smallest orchard on which the clouds
