@@ -132,6 +132,23 @@ def test_resume_after_ctrl_c_matches_uninterrupted_run(sequence, full_run, tmp_p
         assert m[key] == full_run[1][key], key
 
 
+def test_realtime_replay_optimises_each_keyframe_until_the_next_is_due(sequence, full_run, tmp_path):
+    # --realtime: each training keyframe is optimised until the next one is due in a replay of the
+    # keyframe stamps at `speed` x real time, so the traversal takes at least its replayed span,
+    # and every keyframe gets at least one step however slow the machine is.
+    speed = 2.0
+    out = tmp_path / "realtime"
+    res = map_cli(sequence, "--out", out, "--realtime", "--speed", speed, "--quiet")
+    assert res.returncode == 0, res.stderr[-3000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["schedule"] == "until-next" and m["speed"] == speed
+    stamps, _ = read_tum(out / "trajectory_train.tum")
+    assert m["timings"]["train"]["wall_s"] >= (stamps[-1] - stamps[0]) / 1e9 / speed
+    steps = [r["steps"] for r in json.loads((out / "run.json").read_text())["train_views"]["records"]]
+    assert len(steps) == m["n_keyframes_train"] == full_run[1]["n_keyframes_train"] and min(steps) >= 1
+    assert m["steps_per_keyframe_median"] == float(np.median(steps))
+
+
 def test_empty_sequence_folder(tmp_path):
     (tmp_path / "empty").mkdir()
     res = map_cli(tmp_path / "empty", "--out", tmp_path / "run", "--steps-per-keyframe", 1, "--quiet")
