@@ -24,8 +24,9 @@ scan pose; each traversal's track is placed in the world with the ground-truth (
 that first scan, as a robot starts from its GNSS fix, so both traversals and the map share one
 frame. From then on only odometry is used; ATE aligns each traversal anyway.
 
-Interruption: after every training keyframe the mapper, the training-view scores and the run
-state go to RUN_DIR/checkpoint.pt (atomically); `resume=True` replays odometry and segmentation
+Interruption: after every training keyframe (online: at most every `checkpoint_every_s`, 60 s by
+default, and after the last one) the mapper, the training-view scores and the run state go to
+RUN_DIR/checkpoint.pt (atomically); `resume=True` replays odometry and segmentation
 over the keyframes already mapped (both deterministic; the fusion helper is fed them again) and
 continues. In the deterministic mode the same command gives the same bytes (the ground plane's
 RANSAC is our seeded one: Open3D's was the source of run-to-run differences), so a resumed run
@@ -37,6 +38,7 @@ from __future__ import annotations
 import itertools
 import json
 import logging
+import math
 import multiprocessing as mp
 import os
 import queue
@@ -240,6 +242,13 @@ def _gaussian_colors(mapper: Mapper) -> tuple[np.ndarray, np.ndarray]:
 # ----------------------------------------------------------------------------------------------
 # The run
 # ----------------------------------------------------------------------------------------------
+# Online, a checkpoint (the whole map with its Adam moments, 256-340 B per Gaussian: 68 MB and
+# 0.3 s for the demo's 263k Gaussians, tens of GB at the paper's tens of millions) would take the
+# time it costs from the next keyframe's optimisation, so it is written at most this often; the
+# deterministic mode writes one after every keyframe (its resume is exact at any keyframe).
+ONLINE_CHECKPOINT_S = 60.0
+
+
 @dataclass
 class RunOptions:
     steps_per_keyframe: int | None = None   # fixed schedule; None: "until next" at `speed`
@@ -251,6 +260,15 @@ class RunOptions:
     max_keyframes: int | None = None        # map only the first N training keyframes
     rerun: Path | None = None
     mcap: Path | None = None
+    checkpoint_every_s: float | None = None  # least wall time between checkpoints [s]; 0: after
+                                            # every training keyframe; None: 0 with the fixed
+                                            # schedule, ONLINE_CHECKPOINT_S with "until next"
+
+    @property
+    def checkpoint_interval_s(self) -> float:
+        if self.checkpoint_every_s is not None:
+            return float(self.checkpoint_every_s)
+        return 0.0 if self.steps_per_keyframe is not None else ONLINE_CHECKPOINT_S
 
 
 @dataclass
@@ -327,7 +345,14 @@ def run_pipeline(sequence, out_dir, cfg: RunConfig | None = None, opts: RunOptio
                 write_tum(out / f"gt_{name}.tum", np.array([s for s, _ in gt], np.int64),
                           np.array([g for _, g in gt]).reshape(-1, 4, 4))
 
-    def checkpoint() -> None:
+    written = {"at": -math.inf, "done": start}    # the last checkpoint: when, after how many keyframes
+
+    def checkpoint(final: bool = False) -> None:
+        """After a training keyframe: write the checkpoint once the interval has passed; `final`:
+        unless the last one already holds every keyframe done."""
+        if (written["done"] == done) if final else (time.perf_counter() - written["at"] < opts.checkpoint_interval_s):
+            return
+        written.update(at=time.perf_counter(), done=done)
         save_checkpoint(ckpt_path, {
             "run": state_json, "mapper": mapper.state_dict(), "score": score.state_dict(),
             "torch_rng": torch.get_rng_state(), "extra": json.dumps(extra), "keyframes_done": done,
@@ -419,6 +444,7 @@ def run_pipeline(sequence, out_dir, cfg: RunConfig | None = None, opts: RunOptio
                     progress(Progress(name, kf.index + 1, result, time.perf_counter() - t_kf,
                                       helper.pending if helper is not None else 0))
             if train:
+                checkpoint(final=True)
                 save_map(out / "map.ply", mapper.store)   # the map as trained: validation never changes it
             scans = odos[0].track if odos else []
             timings[name] = {
@@ -519,7 +545,7 @@ def map_command(sequence: Path | None, out: Path, config: Path | None = None, ov
                 arch: str = "auto", steps_per_keyframe: int | None = None, realtime: bool = False,
                 speed: float = 1.0, rerun: Path | None = None, mcap: Path | None = None, variant: str = "full",
                 poses: str = "odometry", resume: bool = False, max_keyframes: int | None = None,
-                show_progress: bool = True) -> int:
+                show_progress: bool = True, checkpoint_every_s: float | None = None) -> int:
     """tools/map.py: resolve the sequence (the cached demo when None), the config (configs/cpu.yaml
     by default) and the backend, run the pipeline with a progress display, print the headline
     metrics. Returns the exit code: 0 done, 2 bad input (message names the file), 130 interrupted."""
@@ -545,7 +571,8 @@ def map_command(sequence: Path | None, out: Path, config: Path | None = None, ov
         backend = select_backend(arch)
         opts = RunOptions(steps_per_keyframe=None if realtime else steps_per_keyframe, speed=speed,
                           variant=variant, poses=poses, device=str(backend.device), resume=resume,
-                          max_keyframes=max_keyframes, rerun=rerun, mcap=mcap)
+                          max_keyframes=max_keyframes, rerun=rerun, mcap=mcap,
+                          checkpoint_every_s=checkpoint_every_s)
         if show_progress:
             with RichProgress() as bar:
                 metrics = run_pipeline(sequence, out, cfg, opts, progress=bar)

@@ -20,6 +20,7 @@ from arborsplat_ti.evaluation.run_metrics import HEADLINE, evaluate_run
 from arborsplat_ti.evaluation.trajectory import read_tum
 from arborsplat_ti.fusion.records import SemanticCloudPoints
 from arborsplat_ti.mapping.map_io import load_checkpoint, read_map_ply
+from arborsplat_ti.pipeline import ONLINE_CHECKPOINT_S, RunOptions
 from arborsplat_ti.sim.generate import generate
 
 REPO = Path(__file__).resolve().parents[1]
@@ -147,6 +148,10 @@ def test_realtime_replay_optimises_each_keyframe_until_the_next_is_due(sequence,
     steps = [r["steps"] for r in json.loads((out / "run.json").read_text())["train_views"]["records"]]
     assert len(steps) == m["n_keyframes_train"] == full_run[1]["n_keyframes_train"] and min(steps) >= 1
     assert m["steps_per_keyframe_median"] == float(np.median(steps))
+    # online, checkpoints come at most every ONLINE_CHECKPOINT_S, and one after the last keyframe
+    assert RunOptions().checkpoint_interval_s == ONLINE_CHECKPOINT_S > 0
+    assert RunOptions(steps_per_keyframe=STEPS).checkpoint_interval_s == 0.0
+    assert load_checkpoint(out / "checkpoint.pt")["keyframes_done"] == len(steps)
 
 
 def test_empty_sequence_folder(tmp_path):

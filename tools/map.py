@@ -49,10 +49,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--poses", choices=["odometry", "ground-truth"], default="odometry")
     p.add_argument("--max-keyframes", type=int, default=None, help="map only the first N training keyframes")
     p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
+    p.add_argument("--checkpoint-every-s", type=float, default=None, metavar="S",
+                   help="least wall time between checkpoints; default: after every keyframe in the "
+                        "deterministic mode, every 60 s with --realtime")
     p.add_argument("--quiet", action="store_true", help="no progress display")
     a = p.parse_args(argv)
     return map_command(a.sequence, a.out, a.config, a.set, a.arch, a.steps_per_keyframe, a.realtime, a.speed,
-                       a.rerun, a.mcap, a.variant, a.poses, a.resume, a.max_keyframes, not a.quiet)
+                       a.rerun, a.mcap, a.variant, a.poses, a.resume, a.max_keyframes, not a.quiet,
+                       a.checkpoint_every_s)
 
 
 if __name__ == "__main__":
