@@ -357,12 +357,13 @@ def test_semantic_logits_learn_only_from_l_sem_while_visible(sequence):
     assert torch.equal(store.active_ids, ids_before)
     assert torch.equal(after[-1], before[-1])              # invisible: unchanged
     assert not torch.equal(after[:-1], before[:-1])        # visible ones learn
-    # with the semantic loss switched off the logits never change
+    # with the semantic loss switched off the logits never change, and no semantic field is
+    # rendered or scored (Table IV: "no semantic field is learned")
     cfg_off = apply_variant(MapperConfig(**TEST_CFG), "no-sem-loss")
     m2, res = _map(sequence, cfg_off, 1)
     assert "sem_logits" not in m2.store.trainable
     assert float(m2.store.active["sem_logits"].abs().max()) == 0.0
-    assert math.isnan(res[0].loss_last["sem"]) and res[0].labels is not None
+    assert math.isnan(res[0].loss_last["sem"]) and res[0].labels is None
 
 
 def test_switches_change_what_they_claim(sequence):

@@ -61,7 +61,7 @@ def _trajectory(run: Path, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarra
 def _render(store, frame, T_world_cam, mcfg: dict, width: int, height: int):
     cam = frame.camera.scaled(width, height)
     return render_pose(store, T_world_cam, cam.K, width, height, near=mcfg["near_m"], far=mcfg["far_m"],
-                       alpha_max=mcfg["alpha_max"], eps2d=mcfg["eps2d"], semantics=mcfg["semantics"],
+                       alpha_max=mcfg["alpha_max"], eps2d=mcfg["eps2d"], semantics=mcfg["semantics"] and mcfg["semantic_loss"],
                        opacity_eps=mcfg["opacity_eps"], sky_alpha=mcfg["sky_alpha"])
 
 

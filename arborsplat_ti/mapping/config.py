@@ -114,7 +114,8 @@ class MapperConfig:
     height_prior: bool = True            # False: raw segmenter labels (with sky) supervise
     opacity_norm: bool = True            # False: softmax(S) instead of softmax(S / max(A, eps))
     learn_v_sem: bool = False            # True: v_sem learnable from 0 like v_photo
-    semantic_loss: bool = True           # False: no L_sem (segmentation still runs, logits frozen)
+    semantic_loss: bool = True           # False: no L_sem (segmentation still runs, logits frozen;
+                                         # no semantic field is rendered or scored)
     semantics: bool = True               # False: Ours-NS (no segmentation, no semantic field)
 
     seed: int = 0                        # torch seed (split sampling); same seed -> same map
@@ -153,6 +154,12 @@ class MapperConfig:
             if f < 0:
                 raise ValueError(f"class_floors[{CLASS_NAMES[c]}] must be >= 0, got {f}")
         return self
+
+    @property
+    def learns_semantics(self) -> bool:
+        """A semantic field is learned: neither Ours-NS nor "no semantic loss" learns one (Table IV),
+        so neither renders nor scores semantics (the latter's logits stay at their zero start)."""
+        return self.semantics and self.semantic_loss
 
     @property
     def single_pass(self) -> bool:

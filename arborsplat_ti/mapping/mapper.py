@@ -57,7 +57,7 @@ def store_lrs(cfg: MapperConfig) -> dict[str, float]:
     lrs = {"means": cfg.lr_means * cfg.spatial_lr_scale_m, "log_scales": cfg.lr_log_scales,
            "quats": cfg.lr_quats, "opacity_logits": cfg.lr_opacity, "sh_dc": cfg.lr_sh_dc,
            "sh_rest": cfg.lr_sh_rest}
-    if cfg.semantics and cfg.semantic_loss:
+    if cfg.learns_semantics:
         lrs["sem_logits"] = cfg.lr_semantics
     return lrs
 
@@ -125,7 +125,7 @@ class Mapper:
         scales = torch.exp(a["log_scales"])
         opac = torch.sigmoid(a["opacity_logits"])
         colors = eval_colors(a["sh_dc"], a["sh_rest"], means, view.cam_center)
-        logits = a["sem_logits"] if cfg.semantics else None
+        logits = a["sem_logits"] if cfg.learns_semantics else None
         common = dict(near=cfg.near_m, far=cfg.far_m, alpha_max=cfg.alpha_max, eps2d=cfg.eps2d)
         if cfg.single_pass or logits is None:
             out = rasterize(means, quats, scales, opac, colors, logits, view.viewmat, view.K_render,
@@ -145,7 +145,7 @@ class Mapper:
         out, sem = self.render(view)
         l_photo = photometric_loss(out.color, view.image, self.window, cfg.ssim_weight)
         l_sem = None
-        if cfg.semantics and cfg.semantic_loss and view.labels is not None:
+        if cfg.learns_semantics and view.labels is not None:
             l_sem = semantic_loss(sem.logits, sem.alpha, view.labels, cfg.opacity_norm, cfg.opacity_eps)
         total = self.balancer(l_photo, l_sem)
         total.backward()
