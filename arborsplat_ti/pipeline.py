@@ -350,7 +350,11 @@ def run_pipeline(sequence, out_dir, cfg: RunConfig | None = None, opts: RunOptio
     def checkpoint(final: bool = False) -> None:
         """After a training keyframe: write the checkpoint once the interval has passed; `final`:
         unless the last one already holds every keyframe done."""
-        if (written["done"] == done) if final else (time.perf_counter() - written["at"] < opts.checkpoint_interval_s):
+        if final:
+            due = written["done"] != done
+        else:
+            due = time.perf_counter() - written["at"] >= opts.checkpoint_interval_s
+        if not due:
             return
         written.update(at=time.perf_counter(), done=done)
         save_checkpoint(ckpt_path, {

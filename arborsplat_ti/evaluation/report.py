@@ -122,7 +122,6 @@ def plot_iou(path: Path, iou_sets: dict[str, dict[str, float]]) -> None:
     _save_figure(fig, path)
 
 
-
 def metrics_tables(m: dict) -> str:
     """The markdown tables of a metrics.json dict (absent keys print as —)."""
     rows = [

@@ -30,6 +30,8 @@ from ..data.formats import atomic_write_text
 from ..data.reader import Sequence, open_sequence
 from ..fusion.records import SemanticCloudPoints
 from ..fusion.scoring import ReferenceView, score_clouds
+from ..configtree import update
+from ..mapping.config import MapperConfig
 from ..mapping.losses import gaussian_window, ssim
 from ..mapping.map_io import load_map
 from ..mapping.mapper import psnr_db
@@ -58,11 +60,11 @@ def _trajectory(run: Path, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return common, T_est[i], T_gt[j]
 
 
-def _render(store, frame, T_world_cam, mcfg: dict, width: int, height: int):
+def _render(store, frame, T_world_cam, mcfg: MapperConfig, width: int, height: int):
     cam = frame.camera.scaled(width, height)
-    return render_pose(store, T_world_cam, cam.K, width, height, near=mcfg["near_m"], far=mcfg["far_m"],
-                       alpha_max=mcfg["alpha_max"], eps2d=mcfg["eps2d"], semantics=mcfg["semantics"] and mcfg["semantic_loss"],
-                       opacity_eps=mcfg["opacity_eps"], sky_alpha=mcfg["sky_alpha"])
+    return render_pose(store, T_world_cam, cam.K, width, height, near=mcfg.near_m, far=mcfg.far_m,
+                       alpha_max=mcfg.alpha_max, eps2d=mcfg.eps2d, semantics=mcfg.learns_semantics,
+                       opacity_eps=mcfg.opacity_eps, sky_alpha=mcfg.sky_alpha)
 
 
 def _mean(values: list[float | None]) -> float | None:
@@ -83,7 +85,7 @@ def evaluate_run(run_dir, device: str = "cpu", sequence: Sequence | None = None)
     info = json.loads(info_path.read_text())
     seq = sequence or open_sequence(info["sequence"])
     cfg = info["config"]
-    mcfg = cfg["mapper"]
+    mcfg = update(MapperConfig(), cfg["mapper"], "mapper.")   # the run's mapper config, as run
     metrics: dict = {k: info[k] for k in ("sequence", "species", "variant", "poses", "schedule", "speed",
                                           "n_keyframes_train", "n_keyframes_val", "n_gaussians",
                                           "max_active_gaussians", "steps_per_keyframe_median", "wall_s",
@@ -114,9 +116,9 @@ def evaluate_run(run_dir, device: str = "cpu", sequence: Sequence | None = None)
     metrics["target_miou_tv"] = tgt.summary()["miou"]
 
     # -- held-out frames from the final map, and the sample views
-    store = load_map(run / "map.ply", device=device, voxel_size_m=mcfg["voxel_size_m"])
-    window = gaussian_window(mcfg["ssim_window"], mcfg["ssim_sigma"])
-    rw, rh, lw, lh = mcfg["render_width"], mcfg["render_height"], mcfg["label_width"], mcfg["label_height"]
+    store = load_map(run / "map.ply", device=device, voxel_size_m=mcfg.voxel_size_m)
+    window = gaussian_window(mcfg.ssim_window, mcfg.ssim_sigma)
+    rw, rh, lw, lh = mcfg.render_width, mcfg.render_height, mcfg.label_width, mcfg.label_height
     lpips, metrics["lpips_status"] = load_lpips(device)
     cm_ho, psnr_val, ssim_val, lpips_val, views = ConfusionMatrix(), [], [], [], []
     for name, trav in seq.traversals.items():
