@@ -69,7 +69,7 @@ def test_ply_round_trip_is_exact_and_has_the_3dgs_layout(tmp_path, sh_degree):
     loaded = load_map(path)
     assert loaded.n_active == 0 and loaded.n_dormant == len(store)
     for name in FIELDS:
-        assert torch.equal(loaded.dormant_rows().fields[name], want.fields[name])
+        assert torch.equal(loaded.all_rows().fields[name], want.fields[name])
 
 
 def test_colour_and_opacity_conventions_in_the_ply(tmp_path):

@@ -21,7 +21,7 @@ from arborsplat_ti.config import RunConfig
 from arborsplat_ti.mapping import MapperConfig, Mapper, apply_variant, prepare_view
 from arborsplat_ti.mapping.gaussians import FIELDS, GaussianStore
 from arborsplat_ti.mapping.losses import LossBalancer, normalized_logits, photometric_loss, semantic_loss
-from arborsplat_ti.mapping.map_io import read_map_ply
+from arborsplat_ti.mapping.map_io import load_checkpoint, read_map_ply
 from arborsplat_ti.mapping.refinement import DensifyStats, refine
 from arborsplat_ti.imaging import photometric_target
 from arborsplat_ti.mapping.views import VisibleSpace
@@ -37,9 +37,11 @@ LRS = {"means": 1e-3, "log_scales": 5e-3, "quats": 1e-3, "opacity_logits": 5e-2,
 # --------------------------------------------------------------------------------------------
 # Store: active/dormant swap
 # --------------------------------------------------------------------------------------------
-def _grid_store(seed=0, n=6000):
+def _grid_store(spill_dir=None, seed=0, n=6000):
+    """spill_dir: dormant blocks go there at once (a zero RAM budget)."""
     gen = torch.Generator().manual_seed(seed)
-    store = GaussianStore(torch.device("cpu"), sh_degree=0, lrs=LRS, voxel_size_m=0.1)
+    store = GaussianStore(torch.device("cpu"), sh_degree=0, lrs=LRS, voxel_size_m=0.1, spill_dir=spill_dir,
+                          dormant_ram_bytes=0)
     store.add({
         "means": torch.rand(n, 3, generator=gen) * 3.0 - 1.5,
         "log_scales": torch.randn(n, 3, generator=gen) - 4,
@@ -66,8 +68,11 @@ def _voxel_ids(points: np.ndarray) -> set:
     return {tuple(v) for v in np.floor(points.astype(np.float64) * 10.0).astype(np.int64)}
 
 
-def test_active_dormant_swap_is_lossless_and_exact():
-    store = _grid_store()
+@pytest.mark.parametrize("spilled", [False, True])
+def test_active_dormant_swap_is_lossless_and_exact(spilled, tmp_path):
+    # spilled: every dormant block goes to a file at once (a zero RAM budget), and must come back
+    # bit for bit
+    store = _grid_store(tmp_path / "dormant" if spilled else None)
     before = _by_id(store.all_rows())
     steps = store.adam_steps()
     rng = np.random.default_rng(1)
@@ -94,7 +99,13 @@ def test_active_dormant_swap_is_lossless_and_exact():
         assert set(store.active_ids.tolist()) == want
         assert stats.kept + stats.reactivated == store.n_active
         assert store.n_active + store.n_dormant == len(before)
-    assert stats.reactivated > 0 and len(store.blocks) >= 2
+    assert stats.reactivated > 0 and len(store.dormant.blocks) >= 2
+    if spilled:
+        assert store.dormant.ram_bytes() == 0 and store.dormant.disk_bytes() > 0
+        files = set((tmp_path / "dormant").glob("*.pt"))
+        assert len(files) > len(store.dormant.blocks)            # replaced blocks' files stay ...
+        store.dormant.commit()                                    # ... until a checkpoint holds the new ones
+        assert {p.name for p in (tmp_path / "dormant").glob("*.pt")} == {b.file for b in store.dormant.blocks}
 
 
 def test_visible_space_activates_what_the_keyframe_sees():
@@ -133,7 +144,7 @@ def test_visible_space_activates_what_the_keyframe_sees():
     lo, hi = space.world_box()
     assert np.all(lo <= points[[0, 1, 3]].numpy().min(0)) and np.all(points[[0, 1, 3]].numpy().max(0) <= hi)
     store.activate(torch.zeros((0, 3)))                                # all dormant again
-    n_blocks = len(store.blocks)
+    n_blocks = len(store.dormant.blocks)
     assert n_blocks >= 2 and store.activate(torch.zeros((0, 3)), space).blocks_tested == n_blocks
     shifted = VisibleSpace(torch.tensor([[1.0, 0, 0, -100], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]), K,
                            surface, near_m=0.01, far_m=20.0)          # a camera 100 m away
@@ -493,10 +504,17 @@ def _run(seq, out, cfg: MapperConfig, variant="full", max_keyframes=3, resume=Fa
 def test_a_run_on_ground_truth_poses_writes_the_map_and_resume_equals_uninterrupted(sequence, tmp_path):
     cfg = MapperConfig(**{**TEST_CFG, "steps_per_keyframe": 4})
     a = _run(sequence, tmp_path / "a", cfg, "ns")
-    _run(sequence, tmp_path / "c", cfg, "ns", max_keyframes=2)        # "interrupted" after 2
-    c = _run(sequence, tmp_path / "c", cfg, "ns", resume=True)
+    # the resumed run keeps no dormant Gaussian in RAM: its checkpoint names spilled files
+    spilled = dataclasses.replace(cfg, dormant_ram_mb=0)
+    _run(sequence, tmp_path / "c", spilled, "ns", max_keyframes=2)    # "interrupted" after 2
+    files = {p.name for p in (tmp_path / "c" / "dormant").glob("*.pt")}
+    assert files and files == {b["file"] for b in load_checkpoint(tmp_path / "c" / "checkpoint.pt")
+                               ["mapper"]["store"]["blocks"]}
+    c = _run(sequence, tmp_path / "c", spilled, "ns", resume=True)
     _assert_same_rows(read_map_ply(tmp_path / "a" / "map.ply")[0], read_map_ply(tmp_path / "c" / "map.ply")[0])
+    assert not (tmp_path / "a" / "dormant").exists()                  # within the default budget
     assert a["n_keyframes_train"] == 3 and a["psnr_train_db"] == c["psnr_train_db"]
+    assert a["psnr_val_db"] is not None and a["psnr_val_db"] == c["psnr_val_db"]   # held-out renders read the files
     assert a["miou_tv"] is None and a["cloud_struct_miou_fused"] is None     # Ours-NS: no labels, no fusion
     # the full configuration writes every metric tools/map.py promises, and the labels
     full = MapperConfig(**{**TEST_CFG, "steps_per_keyframe": 3})

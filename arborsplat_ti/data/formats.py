@@ -5,11 +5,14 @@ temporary name in the same folder and renames, so an interrupted run never leave
 """
 from __future__ import annotations
 
+import contextlib
 import io
 import os
 import re
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
+from typing import BinaryIO
 
 import cv2
 import numpy as np
@@ -49,17 +52,18 @@ def parse_stamp(name: str) -> int:
 # --------------------------------------------------------------------------------------------
 # Atomic writes
 # --------------------------------------------------------------------------------------------
-def atomic_write_bytes(path: os.PathLike | str, data: bytes) -> None:
-    """Write `data` to `path` through a temporary file in the same folder and a rename. A full
-    disk or a folder that cannot be written is a DatasetError naming the file; the old file, if
-    any, stays as it was."""
+@contextlib.contextmanager
+def atomic_writer(path: os.PathLike | str) -> Iterator[BinaryIO]:
+    """A binary file that becomes `path` only when the block ends without an error: written
+    through a temporary file in the same folder and a rename. A full disk or a folder that cannot
+    be written is a DatasetError naming the file; the old file, if any, stays as it was."""
     path = Path(path)
     tmp = None
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
         with os.fdopen(fd, "wb") as f:
-            f.write(data)
+            yield f
         os.replace(tmp, path)
     except BaseException as exc:
         if tmp is not None and os.path.exists(tmp):
@@ -67,6 +71,12 @@ def atomic_write_bytes(path: os.PathLike | str, data: bytes) -> None:
         if isinstance(exc, OSError):
             raise DatasetError(path, f"cannot be written ({exc.strerror or exc})") from None
         raise
+
+
+def atomic_write_bytes(path: os.PathLike | str, data: bytes) -> None:
+    """Write `data` to `path` at once (see atomic_writer)."""
+    with atomic_writer(path) as f:
+        f.write(data)
 
 
 def atomic_write_text(path: os.PathLike | str, text: str) -> None:

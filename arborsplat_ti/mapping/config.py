@@ -20,6 +20,9 @@ class MapperConfig:
     max_active: int = 400_000            # active cap; growth (seeding, densification) stops at it.
                                          # Paper: 3.6e6 (a 24 GB RTX 4090); CPU: 4e5 keeps the
                                          # per-step cost bounded on 2 cores
+    dormant_ram_mb: float = 256.0        # dormant Gaussians kept in host RAM (256 B each with RGB
+                                         # colour: 1 M); past it the blocks the robot met longest
+                                         # ago go to RUN_DIR/dormant/ (a long route's map on disk)
     max_point_depth_m: float = 20.0      # LiDAR returns beyond this depth are not used (= far_m)
     max_stereo_depth_m: float = 6.0      # stereo points beyond this depth are not used: the
                                          # generated stereo's median |error| is 0.07 m at 2-4 m,
@@ -158,6 +161,8 @@ class MapperConfig:
             raise ValueError(f"seed_semantics must be 'zero' or 'posterior', got {self.seed_semantics!r}")
         if not 0 < self.init_opacity < 1:
             raise ValueError(f"init_opacity must be in (0, 1), got {self.init_opacity}")
+        if not self.dormant_ram_mb >= 0:
+            raise ValueError(f"mapper: dormant_ram_mb must be >= 0, got {self.dormant_ram_mb}")
         if self.budget < 0 or self.max_active <= 0 or self.steps_per_keyframe < 1:
             raise ValueError(f"mapper: budget must be >= 0 (got {self.budget}), max_active > 0 (got "
                              f"{self.max_active}) and steps_per_keyframe >= 1 (got {self.steps_per_keyframe})")

@@ -17,11 +17,12 @@ Adam step counter stays with the optimizer: torch's Adam keeps one counter per p
 not per row, so a Gaussian that comes back resumes its moments under the running counter (as
 rows added by 3DGS densification join with zero moments under it).
 
-The dormant set is a list of blocks, one per deactivation, each with the voxel-index bounding box of
-its means. A keyframe tests only blocks whose box meets its own (its points' box, or its view
-frustum's box for the visible-space test); a block with returning rows is
+The dormant set (dormant.DormantSet) is a list of blocks, one per deactivation, each with the
+voxel-index bounding box of its means. A keyframe tests only blocks whose box meets its own (its
+points' box, or its view frustum's box for the visible-space test); a block with returning rows is
 rewritten without them, others are not touched. So a swap costs memory and time in proportion to
-what moves and what is near, and dormant size is bounded by host memory alone (no whole-set copies).
+what moves and what is near (no whole-set copies). With a spill folder, blocks beyond a RAM
+budget live in files, so the host holds a bounded part of a long route's map.
 
 The optimizer is torch's Adam with one parameter group per field. `step(visible)` leaves the rows
 of Gaussians not visible in the current render unchanged (values and moments): gradients of hidden
@@ -31,6 +32,8 @@ semantic logits change only while their Gaussian is active and visible (paper Se
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from collections.abc import Iterator
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -39,6 +42,8 @@ import torch
 from kernels.voxel_hash import VoxelHashTable, voxel_indices, voxel_keys
 
 from ..classes import NUM_CLASSES
+from .dormant import DormantSet
+from .rows import Rows
 from .sh import num_rest
 
 if TYPE_CHECKING:
@@ -51,48 +56,6 @@ def row_shapes(sh_degree: int, num_classes: int = NUM_CLASSES) -> dict[str, tupl
     """Per-Gaussian shape of each field."""
     return {"means": (3,), "log_scales": (3,), "quats": (4,), "opacity_logits": (), "sh_dc": (3,),
             "sh_rest": (num_rest(sh_degree), 3), "sem_logits": (num_classes,)}
-
-
-@dataclass
-class Rows:
-    """A set of Gaussians: fields, Adam moments of the trainable fields, persistent ids."""
-
-    fields: dict[str, torch.Tensor]
-    exp_avg: dict[str, torch.Tensor]
-    exp_avg_sq: dict[str, torch.Tensor]
-    ids: torch.Tensor                      # (n,) int64
-
-    def __len__(self) -> int:
-        return int(self.ids.shape[0])
-
-    def select(self, index: torch.Tensor) -> "Rows":
-        """Rows at a bool mask or an index tensor."""
-        return Rows({k: v[index] for k, v in self.fields.items()},
-                    {k: v[index] for k, v in self.exp_avg.items()},
-                    {k: v[index] for k, v in self.exp_avg_sq.items()}, self.ids[index])
-
-    def to(self, device) -> "Rows":
-        return Rows({k: v.to(device) for k, v in self.fields.items()},
-                    {k: v.to(device) for k, v in self.exp_avg.items()},
-                    {k: v.to(device) for k, v in self.exp_avg_sq.items()}, self.ids.to(device))
-
-    @staticmethod
-    def cat(parts: list["Rows"]) -> "Rows":
-        first = parts[0]
-        return Rows({k: torch.cat([p.fields[k] for p in parts]) for k in first.fields},
-                    {k: torch.cat([p.exp_avg[k] for p in parts]) for k in first.exp_avg},
-                    {k: torch.cat([p.exp_avg_sq[k] for p in parts]) for k in first.exp_avg_sq},
-                    torch.cat([p.ids for p in parts]))
-
-
-@dataclass
-class DormantBlock:
-    """Host-memory Gaussians moved out together, with their voxel keys and voxel-index box."""
-
-    rows: Rows
-    keys: torch.Tensor                     # (n,) int64 voxel keys of the means (fixed while dormant)
-    lo: np.ndarray                         # (3,) int64 smallest voxel index of any mean
-    hi: np.ndarray                         # (3,) int64 largest
 
 
 @dataclass
@@ -112,6 +75,8 @@ class GaussianStore:
     adam_eps: float = 1e-15
     voxel_size_m: float = 0.1
     max_active: int = 3_600_000
+    spill_dir: Path | None = None                # where dormant blocks past the RAM budget go
+    dormant_ram_bytes: float = float("inf")      # in-RAM dormant rows before spilling
 
     def __post_init__(self):
         self.device = torch.device(self.device)
@@ -139,7 +104,7 @@ class GaussianStore:
                 p = g["params"][0]
                 self.optimizer.state[p] = {"step": torch.tensor(0.0), "exp_avg": torch.zeros_like(p),
                                            "exp_avg_sq": torch.zeros_like(p)}
-        self.blocks: list[DormantBlock] = []
+        self.dormant = DormantSet(self.voxel_size_m, self.spill_dir, self.dormant_ram_bytes)
         self.next_id = 0
 
     # ------------------------------------------------------------------------------------------
@@ -151,7 +116,7 @@ class GaussianStore:
 
     @property
     def n_dormant(self) -> int:
-        return sum(len(b.rows) for b in self.blocks)
+        return len(self.dormant)
 
     def __len__(self) -> int:
         return self.n_active + self.n_dormant
@@ -176,15 +141,15 @@ class GaussianStore:
         return Rows(fields, {n: st[self.active[n]]["exp_avg"] for n in self.trainable},
                     {n: st[self.active[n]]["exp_avg_sq"] for n in self.trainable}, self.active_ids)
 
-    def dormant_rows(self) -> Rows:
-        """The dormant set concatenated (a copy; for saving and rendering)."""
-        if not self.blocks:
-            return self._empty_rows("cpu")
-        return Rows.cat([b.rows for b in self.blocks])
+    def row_sets(self) -> Iterator[Rows]:
+        """Every Gaussian on the host in sets: active first, then each dormant block (spilled
+        ones read one at a time, so a whole map is never held twice)."""
+        yield self.active_rows().to("cpu")
+        yield from self.dormant.all_rows()
 
     def all_rows(self) -> Rows:
-        """Every Gaussian on the host: active first, then dormant (a copy)."""
-        return Rows.cat([self.active_rows().to("cpu"), self.dormant_rows()])
+        """Every Gaussian on the host, active first, then dormant, in one copy (small maps, tests)."""
+        return Rows.cat(list(self.row_sets()))
 
     def set_active(self, rows: Rows) -> None:
         """Replace the active set (parameters, moments and ids) by `rows` (moved to the device)."""
@@ -201,10 +166,6 @@ class GaussianStore:
                 data = p
             self.active[name] = data
         self.active_ids = rows.ids.contiguous()
-
-    def _push_dormant(self, rows: Rows, keys: torch.Tensor) -> None:
-        if len(rows):
-            self.blocks.append(self._block(rows, keys))
 
     def add(self, fields: dict[str, torch.Tensor]) -> torch.Tensor:
         """Append new Gaussians to the active set with zero moments; returns their ids.
@@ -276,35 +237,19 @@ class GaussianStore:
         if visible is not None:
             lo_m, hi_m = visible.world_box()
             boxes.append(("view", np.floor(lo_m / vs).astype(np.int64), np.floor(hi_m / vs).astype(np.int64)))
-        returning: list[Rows] = []
-        if boxes and self.blocks:
-            blocks = []
-            for b in self.blocks:
-                met = {name for name, lo, hi in boxes if (b.hi >= lo).all() and (b.lo <= hi).all()}
-                if met:
-                    stats.blocks_tested += 1
-                    back = table.contains(b.keys) if "points" in met else torch.zeros(len(b.keys), dtype=torch.bool)
-                    if "view" in met:
-                        back |= visible.contains(b.rows.fields["means"]).cpu()
-                    if back.any():
-                        returning.append(b.rows.select(back))
-                        stay = ~back
-                        if stay.any():
-                            b = self._block(b.rows.select(stay), b.keys[stay])
-                        else:
-                            continue
-                blocks.append(b)
-            self.blocks = blocks
+        def returns(block_rows: Rows, block_keys: torch.Tensor, met: set[str]) -> torch.Tensor:
+            back = table.contains(block_keys) if "points" in met else torch.zeros(len(block_keys), dtype=torch.bool)
+            if "view" in met:
+                back |= visible.contains(block_rows.fields["means"]).cpu()
+            return back
+
+        returning, stats.blocks_tested = self.dormant.take_returning(boxes, returns) if boxes else ([], 0)
         stats.reactivated = sum(len(r) for r in returning)
         leaving = rows.select(~keep).to("cpu")
         leaving_keys = akeys[~keep].cpu()
         self.set_active(Rows.cat([rows.select(keep)] + [r.to(self.device) for r in returning]))
-        self._push_dormant(leaving, leaving_keys)
+        self.dormant.add(leaving, leaving_keys)
         return stats
-
-    def _block(self, rows: Rows, keys: torch.Tensor) -> DormantBlock:
-        vox = voxel_indices(rows.fields["means"], self.voxel_size_m)
-        return DormantBlock(rows, keys, vox.min(0).values.numpy(), vox.max(0).values.numpy())
 
     # ------------------------------------------------------------------------------------------
     # Optimization
@@ -345,10 +290,9 @@ class GaussianStore:
         return {
             "sh_degree": self.sh_degree, "num_classes": self.num_classes,
             "trainable": list(self.trainable), "next_id": self.next_id,
-            "active": _rows_to_dict(self.active_rows().to("cpu")),
+            "active": self.active_rows().to("cpu").to_dict(),
             "steps": {n: self.optimizer.state[self.active[n]]["step"].clone() for n in self.trainable},
-            "blocks": [{"rows": _rows_to_dict(b.rows), "keys": b.keys, "lo": torch.from_numpy(b.lo),
-                        "hi": torch.from_numpy(b.hi)} for b in self.blocks],
+            "blocks": self.dormant.state_dict(), "activations": self.dormant.activations,
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -356,11 +300,10 @@ class GaussianStore:
                 self.sh_degree, self.num_classes, self.trainable):
             raise ValueError("checkpoint store layout (SH degree, classes, trainable fields) differs "
                              "from this configuration")
-        self.set_active(_rows_from_dict(state["active"]))
+        self.set_active(Rows.from_dict(state["active"]))
         for n in self.trainable:
             self.optimizer.state[self.active[n]]["step"] = state["steps"][n].clone()
-        self.blocks = [DormantBlock(_rows_from_dict(b["rows"]), b["keys"], b["lo"].numpy(), b["hi"].numpy())
-                       for b in state["blocks"]]
+        self.dormant.load_state_dict(state["blocks"], state["activations"])
         self.next_id = int(state["next_id"])
 
     def load_rows(self, rows: Rows) -> None:
@@ -374,7 +317,7 @@ class GaussianStore:
                     {k: rows.exp_avg_sq.get(k, torch.zeros_like(f[k])) for k in self.trainable},
                     torch.arange(n, dtype=torch.int64))
         self.next_id = n
-        self._push_dormant(full, voxel_keys(f["means"], self.voxel_size_m).cpu())
+        self.dormant.add(full, voxel_keys(f["means"], self.voxel_size_m).cpu())
 
     # ------------------------------------------------------------------------------------------
     # Memory accounting
@@ -387,11 +330,3 @@ class GaussianStore:
         trained = 4 * sum(int(np.prod(self.shapes[n])) for n in self.trainable)
         return {"active": params + trained + 2 * trained + 8 + densify_bytes,
                 "dormant": params + 2 * trained + 8 + 8}
-
-
-def _rows_to_dict(rows: Rows) -> dict:
-    return {"fields": rows.fields, "exp_avg": rows.exp_avg, "exp_avg_sq": rows.exp_avg_sq, "ids": rows.ids}
-
-
-def _rows_from_dict(d: dict) -> Rows:
-    return Rows(dict(d["fields"]), dict(d["exp_avg"]), dict(d["exp_avg_sq"]), d["ids"])

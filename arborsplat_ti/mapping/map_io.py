@@ -16,14 +16,15 @@ active/dormant partition, ids, loss weights, RNG state and the mapper's progress
 from __future__ import annotations
 
 import io
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
 import torch
-from plyfile import PlyData, PlyElement
+from plyfile import PlyData
 
 from ..classes import NUM_CLASSES
-from ..data.formats import DatasetError, atomic_write_bytes
+from ..data.formats import DatasetError, atomic_write_bytes, atomic_writer
 from .gaussians import FIELDS, GaussianStore, Rows, row_shapes
 from .sh import num_rest
 
@@ -58,17 +59,30 @@ def ply_columns(rows: Rows, sh_degree: int) -> dict[str, np.ndarray]:
     return cols
 
 
-def write_map_ply(path, rows: Rows, sh_degree: int) -> None:
-    cols = ply_columns(rows, sh_degree)
-    n = len(cols["x"])
-    arr = np.empty(n, dtype=[(k, "<f4") for k in cols])
-    for k, v in cols.items():
-        arr[k] = v
-    ply = PlyData([PlyElement.describe(arr, "vertex")], text=False, byte_order="<",
-                  comments=[f"arborsplat sh_degree {sh_degree}", "3D Gaussian Splatting map with semantic logits sem_*"])
-    buf = io.BytesIO()
-    ply.write(buf)
-    atomic_write_bytes(path, buf.getvalue())
+def write_map_ply(path, row_sets: Iterable[Rows], n: int, sh_degree: int) -> None:
+    """Write `n` Gaussians given as consecutive row sets (e.g. the store's active set and dormant
+    blocks) as a binary little-endian PLY, one set in memory at a time."""
+    names = None
+    with atomic_writer(path) as f:
+        for rows in row_sets:
+            cols = ply_columns(rows, sh_degree)
+            if names is None:
+                names = list(cols)
+                f.write(_ply_header(names, n, sh_degree))
+            arr = np.empty(len(cols["x"]), dtype=[(k, "<f4") for k in names])
+            for k, v in cols.items():
+                arr[k] = v
+            f.write(arr.tobytes())
+            n -= len(arr)
+        if n:
+            raise ValueError(f"write_map_ply: the row sets do not hold the announced count (off by {n})")
+
+
+def _ply_header(names: list[str], n: int, sh_degree: int) -> bytes:
+    lines = ["ply", "format binary_little_endian 1.0", f"comment arborsplat sh_degree {sh_degree}",
+             "comment 3D Gaussian Splatting map with semantic logits sem_*", f"element vertex {n}",
+             *(f"property float {k}" for k in names), "end_header"]
+    return ("\n".join(lines) + "\n").encode("ascii")
 
 
 def read_map_ply(path) -> tuple[Rows, int]:
@@ -123,9 +137,8 @@ def read_map_ply(path) -> tuple[Rows, int]:
 
 def save_map(path, store: GaussianStore) -> int:
     """Write every Gaussian of the store (active, then dormant) as a map PLY; returns the count."""
-    rows = store.all_rows()
-    write_map_ply(path, rows, store.sh_degree)
-    return len(rows)
+    write_map_ply(path, store.row_sets(), len(store), store.sh_degree)
+    return len(store)
 
 
 def load_map(path, device="cpu", voxel_size_m: float = 0.1) -> GaussianStore:

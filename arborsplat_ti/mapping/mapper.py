@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -69,11 +70,13 @@ def psnr_db(render: torch.Tensor, target: torch.Tensor) -> float:
 
 
 class Mapper:
-    def __init__(self, cfg: MapperConfig, device: torch.device | str = "cpu"):
+    def __init__(self, cfg: MapperConfig, device: torch.device | str = "cpu", spill_dir: Path | None = None):
+        """`spill_dir`: where dormant Gaussians past cfg.dormant_ram_mb go (None: all stay in RAM)."""
         self.cfg = cfg.validate()
         self.device = torch.device(device)
         self.store = GaussianStore(self.device, cfg.sh_degree, lrs=store_lrs(cfg), adam_eps=cfg.adam_eps,
-                                   voxel_size_m=cfg.voxel_size_m, max_active=cfg.max_active)
+                                   voxel_size_m=cfg.voxel_size_m, max_active=cfg.max_active, spill_dir=spill_dir,
+                                   dormant_ram_bytes=cfg.dormant_ram_mb * 2**20)
         self.balancer = LossBalancer(cfg.v_photo_init, cfg.v_sem, cfg.learn_v_sem)
         self.balancer_opt = torch.optim.Adam(self.balancer.parameters(), lr=cfg.lr_log_variance)
         self.window = gaussian_window(cfg.ssim_window, cfg.ssim_sigma).to(self.device)

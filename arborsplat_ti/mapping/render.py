@@ -1,7 +1,8 @@
 """Render any pose from a Gaussian store (active and dormant sets), e.g. for held-out evaluation.
 
-The whole map does not go through the rasterizer: each set (the device's active rows, every host
-block) is first culled to the camera frustum, conservatively: the rasterizer culls a Gaussian by
+The whole map does not go through the rasterizer: a dormant block is read only when its box,
+widened by 3.5 x its largest scale, meets the frustum's box; each set (the device's active rows,
+each such block) is then culled to the camera frustum, conservatively: the rasterizer culls a Gaussian by
 its mean's depth (near < z <= far), and a Gaussian whose mean lies more than 3.5 sigma_max (where
 its alpha falls below 1/255 even at opacity 1; sigma <= ln 255) outside a side plane of the frustum,
 widened by 2 px for the 0.3 px^2 dilation, cannot reach a pixel. What remains is rendered in
@@ -23,7 +24,7 @@ from kernels.rasterize import rasterize
 from ..classes import SKY, colorize
 from ..data.formats import atomic_write_bytes
 from ..geometry import invert
-from .gaussians import FIELDS, GaussianStore, Rows
+from .gaussians import FIELDS, GaussianStore
 from .sh import eval_colors
 
 SIGMA_REACH = 3.5   # std devs beyond which alpha < 1/255 for any opacity <= 1
@@ -60,12 +61,28 @@ def frustum_mask(means: torch.Tensor, log_scales: torch.Tensor, viewmat: torch.T
     return keep
 
 
+def frustum_world_box(viewmat: torch.Tensor, K: torch.Tensor, width: int, height: int,
+                      far: float) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) (3,) [m]: the world box of the frustum up to `far`, its image widened by PIXEL_MARGIN
+    (the box of the camera centre and the four far corners holds the whole pyramid)."""
+    Kn = K.detach().cpu().double().numpy()
+    T_world_cam = invert(viewmat.detach().cpu().double().numpy())
+    u = np.array([-PIXEL_MARGIN, width + PIXEL_MARGIN])
+    v = np.array([-PIXEL_MARGIN, height + PIXEL_MARGIN])
+    uu, vv = np.meshgrid(u, v)
+    rays = np.stack([(uu.ravel() - Kn[0, 2]) / Kn[0, 0], (vv.ravel() - Kn[1, 2]) / Kn[1, 1], np.ones(4)], 1)
+    corners_cam = np.vstack([np.zeros((1, 3)), far * rays])
+    corners = corners_cam @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
+    return corners.min(0), corners.max(0)
+
+
 def gather_in_frustum(store: GaussianStore, viewmat: torch.Tensor, K: torch.Tensor, width: int, height: int,
                       near: float, far: float) -> dict[str, torch.Tensor]:
-    """Fields of every Gaussian (active or dormant) that may contribute, on the store's device."""
+    """Fields of every Gaussian (active or dormant) that may contribute, on the store's device.
+    Dormant blocks that cannot reach the frustum's box are not read (spilled ones stay on disk)."""
     parts: list[dict[str, torch.Tensor]] = []
-    sets: list[Rows] = [store.active_rows()] + [b.rows for b in store.blocks]
-    for rows in sets:
+    lo, hi = frustum_world_box(viewmat, K, width, height, far)
+    for rows in [store.active_rows(), *store.dormant.rows_near(lo, hi, SIGMA_REACH)]:
         if len(rows) == 0:
             continue
         m = frustum_mask(rows.fields["means"], rows.fields["log_scales"], viewmat.to(rows.ids.device),

@@ -54,11 +54,12 @@ class Checkpointer:
         differ = sorted(k for k in ours.keys() | theirs.keys() if ours.get(k) != theirs.get(k))
         return "its " + ", ".join(differ) + " differ" if differ else "unreadable identity"
 
-    def after_keyframe(self, done: int, state: Callable[[], dict], final: bool = False) -> None:
+    def after_keyframe(self, done: int, state: Callable[[], dict], final: bool = False) -> bool:
         """After `done` training keyframes: write `state()` once the interval has passed; `final`:
-        unless the last checkpoint already holds every keyframe done."""
+        unless the last checkpoint already holds every keyframe done. True when one was written."""
         due = (self._written_done != done) if final else (time.perf_counter() - self._written_at >= self.interval_s)
         if not due:
-            return
+            return False
         self._written_at, self._written_done = time.perf_counter(), done
         save_checkpoint(self.path, {"run": self.identity, "keyframes_done": done, **state()})
+        return True

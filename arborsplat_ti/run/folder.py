@@ -47,7 +47,7 @@ class RunFolder:
             raise RunFolderBusy(f"{self.path}: --out names a file, not a folder")
         self.path.mkdir(parents=True, exist_ok=True)
         self._take_lock()
-        for tmp in self.path.glob(".*.tmp"):     # left by a run that was killed while writing
+        for tmp in self.path.rglob(".*.tmp"):    # left by a run that was killed while writing
             tmp.unlink(missing_ok=True)
         return self
 

@@ -228,7 +228,7 @@ class OnlineRun:
         self.checkpoints = Checkpointer(self.out / "checkpoint.pt", self.identity, self.opts.checkpoint_interval_s)
         state = self.checkpoints.load() if self.opts.resume else None
         mcfg = self.cfg.mapper
-        self.mapper = Mapper(mcfg, self.opts.device)
+        self.mapper = Mapper(mcfg, self.opts.device, spill_dir=self.out / "dormant")
         lpips, status = load_lpips(self.opts.device)
         log.info("LPIPS: %s", status)
         self.score = TrainingViewScore(self.mapper.window, lpips)
@@ -282,7 +282,7 @@ class OnlineRun:
             self._release(stream, upcoming)    # odometry runs ahead while kf is labelled
             self._keyframe(kf, source, upcoming, t_start, t_kf)
         if trav.name == "train" and self.mapper is not None:
-            self.checkpoints.after_keyframe(self.done, self._checkpoint_state, final=True)
+            self._checkpoint(final=True)
             save_map(self.out / "map.ply", self.mapper.store)   # the map as trained: validation never changes it
         self.journal.end_traversal(source, None if self.labels is None else self.labels.seconds.get(trav.name),
                                    self.start if trav.name == "train" else 0)
@@ -314,7 +314,7 @@ class OnlineRun:
         if maps:
             mapped = self._map(kf, target, lidar, upcoming, t_start, t_kf)  # 5-7. active set, seed, optimise
             self.done = kf.index + 1
-            self.checkpoints.after_keyframe(self.done, self._checkpoint_state)
+            self._checkpoint()
         if not replayed:
             self.journal.keyframe(kf, target, mapped, self.mapper, source, t_kf,
                                   self.fusion.pending if self.fusion is not None else 0)
@@ -335,6 +335,10 @@ class OnlineRun:
         result = self.mapper.process_keyframe(view, stopper)
         ssim = self.score.add(result, view, time.perf_counter() - t_kf)
         return MappedKeyframe(result, view, ssim)
+
+    def _checkpoint(self, final: bool = False) -> None:
+        if self.checkpoints.after_keyframe(self.done, self._checkpoint_state, final):
+            self.mapper.store.dormant.commit()      # spilled blocks only older checkpoints named
 
     def _checkpoint_state(self) -> dict:
         return {"mapper": self.mapper.state_dict(), "score": self.score.state_dict(),

@@ -1,0 +1,195 @@
+"""The dormant set: Gaussians out of the optimizer, in blocks kept in host RAM up to a budget and
+spilled to files beyond it, so a long route's map does not grow the process.
+
+A block is the Gaussians one deactivation moved out together (rows, Adam moments, ids) with the
+0.1 m voxel keys of their means, the voxel-index box of the means and the largest scale [m]. The
+box and the scale stay in RAM for every block (about 100 B a block); the rows of a spilled block
+live in SPILL_DIR/<token>-<n>.pt (torch.save, tensors only) and are read back only when a keyframe
+or a rendered view meets its box. Past `ram_budget_bytes` of in-RAM rows, the blocks a keyframe
+met longest ago are spilled first, so the region around the robot stays in RAM.
+
+Files are immutable: a spilled block that loses returning rows is replaced by a new in-RAM block
+and its file becomes garbage. A checkpoint names the files it holds, so garbage is deleted only by
+`commit()`, which the run calls after a checkpoint is on disk (a crash before that resumes from the
+old checkpoint, whose files are all still there). File names carry a token drawn per process, so a
+new run never overwrites a file an older checkpoint in the same folder names.
+
+Spilling changes no value: rows go through torch.save in float32 and come back bit for bit, and
+blocks keep their order, so a run with everything spilled maps exactly what an in-RAM run maps.
+"""
+from __future__ import annotations
+
+import io
+import secrets
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from kernels.voxel_hash import voxel_indices
+
+from ..data.formats import DatasetError, atomic_write_bytes
+from .rows import Rows
+
+Box = tuple[str, np.ndarray, np.ndarray]     # (name, lo, hi) voxel-index box, both ends inclusive
+
+
+@dataclass
+class DormantBlock:
+    n: int
+    lo: np.ndarray                 # (3,) int64 smallest voxel index of any mean
+    hi: np.ndarray                 # (3,) int64 largest
+    max_scale_m: float             # largest exp(log_scale) of any row: how far one reaches beyond the box
+    rows: Rows | None              # in RAM, or None when spilled
+    keys: torch.Tensor | None      # (n,) int64 voxel keys of the means (fixed while dormant), or None
+    file: str | None = None        # spill file name, while spilled
+    last_met: int = 0              # activation count when a keyframe last met the block
+
+    def nbytes(self) -> int:
+        """Host bytes of the rows and keys (0 when spilled)."""
+        if self.rows is None:
+            return 0
+        r = self.rows
+        tensors = [*r.fields.values(), *r.exp_avg.values(), *r.exp_avg_sq.values(), r.ids, self.keys]
+        return sum(t.numel() * t.element_size() for t in tensors)
+
+
+class DormantSet:
+    def __init__(self, voxel_size_m: float, spill_dir: Path | None = None, ram_budget_bytes: float = float("inf")):
+        self.voxel_size_m = float(voxel_size_m)
+        self.spill_dir = Path(spill_dir) if spill_dir is not None else None
+        self.ram_budget_bytes = float(ram_budget_bytes) if spill_dir is not None else float("inf")
+        self.blocks: list[DormantBlock] = []
+        self.activations = 0
+        self._token = secrets.token_hex(4)
+        self._files_written = 0
+
+    def __len__(self) -> int:
+        return sum(b.n for b in self.blocks)
+
+    def ram_bytes(self) -> int:
+        return sum(b.nbytes() for b in self.blocks)
+
+    def disk_bytes(self) -> int:
+        return sum((self.spill_dir / b.file).stat().st_size for b in self.blocks if b.file is not None)
+
+    # ------------------------------------------------------------------------------------------
+    def add(self, rows: Rows, keys: torch.Tensor) -> None:
+        """A new block of host rows (with their voxel keys); spills old blocks past the budget."""
+        if len(rows):
+            self.blocks.append(self._block(rows, keys))
+            self._spill_past_budget()
+
+    def take_returning(self, boxes: list[Box],
+                       returns: Callable[[Rows, torch.Tensor, set[str]], torch.Tensor]) -> tuple[list[Rows], int]:
+        """Remove the rows coming back to the optimizer: in each block whose box meets one of
+        `boxes`, `returns(rows, keys, names of the boxes met)` gives an (n,) bool mask of them.
+        Returns (the returning rows in block order, the number of blocks tested)."""
+        self.activations += 1
+        returning, kept, tested = [], [], 0
+        for b in self.blocks:
+            met = {name for name, lo, hi in boxes if (b.hi >= lo).all() and (b.lo <= hi).all()}
+            if not met:
+                kept.append(b)
+                continue
+            tested += 1
+            rows, keys = self._rows_of(b)
+            back = returns(rows, keys, met)
+            if not back.any():
+                b.last_met = self.activations
+                kept.append(b)
+                continue
+            returning.append(rows.select(back))
+            if not back.all():                   # the rest: a new block, in RAM (it is near the robot)
+                kept.append(self._block(rows.select(~back), keys[~back]))
+        self.blocks = kept
+        self._spill_past_budget()
+        return returning, tested
+
+    def rows_near(self, lo_m: np.ndarray, hi_m: np.ndarray, reach_per_scale: float) -> Iterator[Rows]:
+        """Rows of every block that may reach into the world box [lo_m, hi_m] (3,) [m]: its means'
+        box widened by `reach_per_scale` x its largest scale. Spilled blocks are read, not kept."""
+        vs = self.voxel_size_m
+        for b in self.blocks:
+            reach = reach_per_scale * b.max_scale_m
+            if (b.hi * vs + vs + reach >= lo_m).all() and (b.lo * vs - reach <= hi_m).all():
+                yield self._rows_of(b)[0]
+
+    def all_rows(self) -> Iterator[Rows]:
+        """Every block's rows in block order (spilled ones read one at a time)."""
+        for b in self.blocks:
+            yield self._rows_of(b)[0]
+
+    # ------------------------------------------------------------------------------------------
+    def _block(self, rows: Rows, keys: torch.Tensor) -> DormantBlock:
+        vox = voxel_indices(rows.fields["means"], self.voxel_size_m)
+        scale = float(torch.exp(rows.fields["log_scales"].max()))
+        return DormantBlock(len(rows), vox.min(0).values.numpy(), vox.max(0).values.numpy(), scale, rows, keys,
+                            last_met=self.activations)
+
+    def _rows_of(self, b: DormantBlock) -> tuple[Rows, torch.Tensor]:
+        if b.rows is not None:
+            return b.rows, b.keys
+        path = self.spill_dir / b.file
+        try:
+            d = torch.load(path, weights_only=True)
+        except (OSError, RuntimeError, EOFError) as exc:
+            raise DatasetError(path, f"spilled dormant Gaussians unreadable ({exc})") from exc
+        return Rows.from_dict(d["rows"]), d["keys"]
+
+    def _spill_past_budget(self) -> None:
+        excess = self.ram_bytes() - self.ram_budget_bytes
+        if excess <= 0:
+            return
+        for b in sorted((b for b in self.blocks if b.rows is not None), key=lambda b: b.last_met):
+            if excess <= 0:
+                break
+            excess -= b.nbytes()
+            self._spill(b)
+
+    def _spill(self, b: DormantBlock) -> None:
+        name = f"{self._token}-{self._files_written:07d}.pt"
+        self._files_written += 1
+        buf = io.BytesIO()
+        torch.save({"rows": b.rows.to_dict(), "keys": b.keys}, buf)
+        atomic_write_bytes(self.spill_dir / name, buf.getvalue())
+        b.rows, b.keys, b.file = None, None, name
+
+    # ------------------------------------------------------------------------------------------
+    def commit(self) -> None:
+        """Delete spill files no block holds (call once a checkpoint naming the blocks is on disk)."""
+        if self.spill_dir is None or not self.spill_dir.is_dir():
+            return
+        held = {b.file for b in self.blocks if b.file is not None}
+        for path in self.spill_dir.glob("*.pt"):
+            if path.name not in held:
+                path.unlink(missing_ok=True)
+
+    def state_dict(self) -> list[dict]:
+        """In-RAM blocks as tensors, spilled ones by file name (the files must stay: see commit)."""
+        out = []
+        for b in self.blocks:
+            d = {"n": b.n, "lo": torch.from_numpy(b.lo), "hi": torch.from_numpy(b.hi),
+                 "max_scale_m": b.max_scale_m, "last_met": b.last_met}
+            if b.rows is None:
+                d["file"] = b.file
+            else:
+                d.update(rows=b.rows.to_dict(), keys=b.keys)
+            out.append(d)
+        return out
+
+    def load_state_dict(self, blocks: list[dict], activations: int) -> None:
+        self.blocks, self.activations = [], int(activations)
+        for d in blocks:
+            rows = keys = None
+            if "file" in d:
+                if self.spill_dir is None or not (self.spill_dir / d["file"]).is_file():
+                    where = self.spill_dir / d["file"] if self.spill_dir is not None else Path(d["file"])
+                    raise DatasetError(where, "spilled dormant Gaussians the checkpoint names are missing; "
+                                              "the run cannot be resumed")
+            else:
+                rows, keys = Rows.from_dict(d["rows"]), d["keys"]
+            self.blocks.append(DormantBlock(int(d["n"]), d["lo"].numpy(), d["hi"].numpy(), float(d["max_scale_m"]),
+                                            rows, keys, d.get("file"), int(d["last_met"])))
