@@ -19,7 +19,6 @@ blocks keep their order, so a run with everything spilled maps exactly what an i
 """
 from __future__ import annotations
 
-import io
 import secrets
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -30,7 +29,7 @@ import torch
 
 from kernels.voxel_hash import voxel_indices
 
-from ..data.formats import DatasetError, atomic_write_bytes
+from ..data.formats import DatasetError, atomic_writer
 from .rows import Rows
 
 Box = tuple[str, np.ndarray, np.ndarray]     # (name, lo, hi) voxel-index box, both ends inclusive
@@ -152,9 +151,8 @@ class DormantSet:
     def _spill(self, b: DormantBlock) -> None:
         name = f"{self._token}-{self._files_written:07d}.pt"
         self._files_written += 1
-        buf = io.BytesIO()
-        torch.save({"rows": b.rows.to_dict(), "keys": b.keys}, buf)
-        atomic_write_bytes(self.spill_dir / name, buf.getvalue())
+        with atomic_writer(self.spill_dir / name) as f:
+            torch.save({"rows": b.rows.to_dict(), "keys": b.keys}, f)
         b.rows, b.keys, b.file = None, None, name
 
     # ------------------------------------------------------------------------------------------

@@ -15,7 +15,6 @@ active/dormant partition, ids, loss weights, RNG state and the mapper's progress
 """
 from __future__ import annotations
 
-import io
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -24,7 +23,7 @@ import torch
 from plyfile import PlyData
 
 from ..classes import NUM_CLASSES
-from ..data.formats import DatasetError, atomic_write_bytes, atomic_writer
+from ..data.formats import DatasetError, atomic_writer
 from .gaussians import FIELDS, GaussianStore, Rows, row_shapes
 from .sh import num_rest
 
@@ -157,9 +156,8 @@ def load_map(path, device="cpu", voxel_size_m: float = 0.1) -> GaussianStore:
 
 def save_checkpoint(path, state: dict) -> None:
     """torch.save through a temporary file and a rename (an interrupted save leaves the old one)."""
-    buf = io.BytesIO()
-    torch.save(state, buf)
-    atomic_write_bytes(path, buf.getvalue())
+    with atomic_writer(path) as f:      # streamed: no second copy of the state in memory
+        torch.save(state, f)
 
 
 def load_checkpoint(path) -> dict:

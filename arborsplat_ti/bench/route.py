@@ -1,0 +1,139 @@
+"""Long routes: peak memory and time per keyframe along a generated route of L metres.
+
+    python tools/bench.py route --length-m 60 [--width 240] [--height 150] [--cache DIR]
+
+Generates pear harvesting with a training traversal of L m at 1 m/s (10 L frames: the generator's
+route runs down one alley, U-turns and comes back along the next) and 10 validation frames, once
+per (length, size) under --cache, then maps it with ground-truth poses (`arborsplat map SEQ --out
+RUN --poses ground-truth`, the full run with labels and fusion) in a child process while this one
+reads /proc every 0.5 s. Reports, as JSON:
+- peak resident memory of the mapping process (its VmHWM) and of its whole process tree (the sum
+  over the run, its label and fusion workers, sampled);
+- time per keyframe (the run's main-thread wall time per training keyframe, run.json
+  `train_views.extra[].main_s`; the first keyframe, which compiles the kernels, left out): medians
+  over the first, middle and last tenth of the keyframes, and last / first;
+- Gaussians in all and at most active, dormant Gaussians held in RAM and spilled to RUN/dormant/,
+  and the bytes per dormant Gaussian in each (RAM: the in-RAM rows' tensors; disk: the files).
+On the CPU backend the device is the host, so device memory is the process's.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from ..mapping.map_io import load_checkpoint
+
+FRAMES_PER_M = 10          # 10 Hz camera at 1 m/s
+PAGE_KB = 4
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--length-m", type=float, required=True, help="length of the training route [m]")
+    p.add_argument("--width", type=int, default=240, help="image width of the generated sequence")
+    p.add_argument("--height", type=int, default=150)
+    p.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "arborsplat_route",
+                   help="generated sequences are kept here and reused")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="configuration override passed to the run (repeatable)")
+
+
+def _sequence(args) -> Path:
+    from ..sim.generate import generate
+
+    frames = int(round(args.length_m * FRAMES_PER_M))
+    seq = args.cache / f"pear_harvesting_{frames}f_{args.width}x{args.height}"
+    if not (seq / "sequence.yaml").is_file() or "complete: false" in (seq / "sequence.yaml").read_text():
+        generate("pear_harvesting", seq, frames=frames, val_frames=10, width=args.width, height=args.height,
+                 overwrite=True, progress=False, jobs=2)
+    return seq
+
+
+def _tree_rss_kb(pid: int) -> tuple[int, int]:
+    """(VmHWM of `pid`, summed VmRSS of `pid` and its descendants) in kB, from /proc."""
+    children: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        children.setdefault(int(fields[1]), []).append(int(stat.parent.name))
+    hwm, total, todo = 0, 0, [pid]
+    while todo:
+        p = todo.pop()
+        todo.extend(children.get(p, []))
+        try:
+            status = Path(f"/proc/{p}/status").read_text()
+        except OSError:
+            continue
+        for line in status.splitlines():
+            if line.startswith("VmRSS:"):
+                total += int(line.split()[1])
+            elif line.startswith("VmHWM:") and p == pid:
+                hwm = int(line.split()[1])
+    return hwm, total
+
+
+def _map(seq: Path, run: Path, overrides: list[str]) -> dict:
+    cmd = [sys.executable, "-m", "arborsplat_ti.cli", "map", str(seq), "--out", str(run), "--poses",
+           "ground-truth", "--quiet", *(a for s in overrides for a in ("--set", s))]
+    t0 = time.perf_counter()
+    hwm = tree = 0
+    with tempfile.TemporaryFile("w+") as err:         # a file, not a pipe: a full pipe would stall it
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, text=True)
+        while proc.poll() is None:
+            h, t = _tree_rss_kb(proc.pid)
+            hwm, tree = max(hwm, h), max(tree, t)
+            time.sleep(0.5)
+        if proc.returncode != 0:
+            err.seek(0)
+            raise RuntimeError(f"the mapping run failed (exit {proc.returncode}): {err.read().strip()[-2000:]}")
+    return {"wall_s": time.perf_counter() - t0, "peak_rss_mb": hwm / 1024, "peak_tree_rss_mb": tree / 1024}
+
+
+def _tenths(seconds: list[float]) -> dict:
+    n = len(seconds)
+    k = max(1, n // 10)
+    first, middle, last = seconds[:k], seconds[n // 2 - k // 2: n // 2 - k // 2 + k], seconds[-k:]
+    med = {"first_tenth": statistics.median(first), "middle_tenth": statistics.median(middle),
+           "last_tenth": statistics.median(last)}
+    return {"keyframe_s_median": med, "last_over_first": med["last_tenth"] / med["first_tenth"]}
+
+
+def _dormant(run: Path) -> dict:
+    blocks = load_checkpoint(run / "checkpoint.pt")["mapper"]["store"]["blocks"]
+    in_ram = [b for b in blocks if "file" not in b]
+    n_ram = sum(int(b["n"]) for b in in_ram)
+    n_disk = sum(int(b["n"]) for b in blocks if "file" in b)
+    ram_bytes = sum(t.numel() * t.element_size() for b in in_ram
+                    for part in (b["rows"]["fields"], b["rows"]["exp_avg"], b["rows"]["exp_avg_sq"])
+                    for t in part.values()) + sum(b["rows"]["ids"].numel() * 8 + b["keys"].numel() * 8 for b in in_ram)
+    disk_bytes = sum(p.stat().st_size for p in (run / "dormant").glob("*.pt")) if (run / "dormant").is_dir() else 0
+    n = n_ram + n_disk
+    return {"blocks": len(blocks), "dormant_in_ram": n_ram, "dormant_on_disk": n_disk,
+            "ram_bytes_per_dormant": ram_bytes / n if n else None,
+            "disk_bytes_per_spilled": disk_bytes / n_disk if n_disk else None, "disk_mb": disk_bytes / 2**20}
+
+
+def run(args) -> dict:
+    if not args.length_m > 0:
+        raise ValueError(f"--length-m must be positive, got {args.length_m}")
+    seq = _sequence(args)
+    with tempfile.TemporaryDirectory(prefix="bench_route_") as tmp:
+        run_dir = Path(tmp) / "run"
+        proc = _map(seq, run_dir, args.set)
+        metrics = json.loads((run_dir / "metrics.json").read_text())
+        extra = json.loads((run_dir / "run.json").read_text())["train_views"]["extra"]
+        seconds = [e["main_s"] for e in extra[1:]]
+        dormant = _dormant(run_dir)
+    return {
+        "benchmark": "route", "length_m": args.length_m, "sequence": str(seq), "size": [args.width, args.height],
+        "overrides": args.set, "keyframes": metrics["n_keyframes_train"], "n_gaussians": metrics["n_gaussians"],
+        "max_active": metrics["max_active_gaussians"], **proc, **_tenths(seconds), "dormant": dormant,
+        "psnr_train_db": metrics["psnr_train_db"], "miou_tv": metrics["miou_tv"],
+    }
