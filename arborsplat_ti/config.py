@@ -125,5 +125,6 @@ def load_run_config(path=None, overrides: list[str] | None = None) -> RunConfig:
     for data in layers:
         cfg = update(cfg, data)
     cfg.mapper.validate()
+    cfg.fusion.validate()
     cfg.prompt_table()
     return cfg

@@ -56,6 +56,8 @@ def test_bad_calibration_values(sequence, tmp_path, capsys, edit, names):
     (["--set", "mapper.budget=-5"], "budget"),
     (["--set", "mapper.render_width=0"], "render_width"),
     (["--set", "odometry.voxel_size=-1"], "voxel_size"),
+    (["--set", "fusion.publish_share=0"], "publish_share"),
+    (["--set", "mapper.dormant_ram_mb=-1"], "dormant_ram_mb"),
     (["--set", "mapper.nope=1"], "mapper.nope"),
     (["--steps-per-keyframe", "0"], "steps per keyframe"),
     (["--set", "species=cherry"], "height_prior.canopy_min_m"),

@@ -29,6 +29,15 @@ class FusionConfig:
     stereo_disparity_sigma_px: float = 0.25   # sd: sub-pixel disparity precision of the matcher
     stereo_depth_tolerance_m: float = 0.10    # = the voxel size: a kept voxel holds its surface
     stereo_range_fallback_m: float = 6.0      # the gate when the calibration has no baseline_m
+    # Publication (helper.py): the fused cloud is voted over all its voxels and written as PLY, which
+    # grows with the route; publications take at most this share of the helper's time (1: after
+    # every keyframe). The final cloud is always published.
+    publish_share: float = 0.25
+
+    def validate(self) -> "FusionConfig":
+        if not 0.0 < self.publish_share <= 1.0:
+            raise ValueError(f"fusion: publish_share must be in (0, 1], got {self.publish_share}")
+        return self
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -15,10 +15,14 @@ so the producer never waits for the helper and no keyframe is ever dropped. A he
 behind shows as a growing `pending` count (keyframes put but not yet fused) and costs memory,
 not keyframes.
 
-Publication: after every keyframe the child range-gates, votes and height-gates the fused cloud,
-drops its sky voxels (`SemanticCloud.fused_cloud`) and, when
-`publish_path` is set, writes it as PLY atomically (temporary file + rename: readers never see a
-half file); a small `FusionStatus` (counts, timings, class counts) goes back on an output queue.
+Publication: the child range-gates, votes and height-gates the fused cloud, drops its sky voxels
+(`SemanticCloud.fused_cloud`) and, when `publish_path` is set, writes it as PLY atomically
+(temporary file + rename: readers never see a half file). That costs time in proportion to the
+cloud, so on a long route it would come to dominate each keyframe and the helper would fall
+behind: a publication that took p seconds is followed by the next only after p (1 - s) / s
+seconds (s = `FusionConfig.publish_share`), and once more after the last keyframe. After each
+keyframe a small `FusionStatus` (counts, timings, the last publication's class counts) goes back
+on an output queue.
 
 Shutdown: `close()` sends an end marker behind the last keyframe, waits for the child to fuse
 everything, receives the final naive and fused clouds and checks that every keyframe put was
@@ -56,13 +60,13 @@ class FusionStatus:
     """Sent after each fused keyframe."""
 
     keyframes: int                  # fused so far
-    voxels: int                     # fused cloud
+    voxels: int                     # fused cloud, as last published
     naive_voxels: int
-    class_counts: dict[int, int]    # published fused cloud, after the height gate
+    class_counts: dict[int, int]    # last published fused cloud, after the height gate
     height_gate: HeightGateStats
     published: PublishedStats       # voxels the range gate and the sky rule removed
     last: KeyframeFusionStats       # the keyframe just fused (its update time in .seconds)
-    publish_seconds: float          # vote + height gate (+ PLY write) after it
+    publish_seconds: float          # vote + height gate (+ PLY write) after it; 0 when not published
     grid_bytes: int                 # memory of both sparse grids
 
 
@@ -137,23 +141,31 @@ def _fuse(in_q, out_q, cfg: FusionConfig, publish_path: str | None, threads: int
     ensure_taichi_for(torch.device("cpu"))
     cloud = SemanticCloud(cfg, "cpu")
     publish_times: list[float] = []
+    next_publication = 0.0              # perf_counter time [s] from which the next one is due
     while True:
         rec = in_q.get()
         if rec is _END:
             break
         stats = cloud.update(rec.validate())
-        t0 = time.perf_counter()
-        fused, gate, published = cloud.fused_cloud()
-        if publish_path is not None:
-            fused.to_ply(publish_path)
-        publish_times.append(time.perf_counter() - t0)
+        seconds = 0.0
+        if time.perf_counter() >= next_publication:
+            (fused, gate, published), seconds = _publish(cloud, publish_path)
+            next_publication = time.perf_counter() + seconds * (1.0 - cfg.publish_share) / cfg.publish_share
+        publish_times.append(seconds)
         out_q.put(("status", FusionStatus(cloud.keyframes, len(fused), cloud.naive.n, fused.class_counts(),
-                                          gate, published, stats, publish_times[-1], cloud.nbytes)))
-    fused, gate, published = cloud.fused_cloud()
-    if publish_path is not None:
-        fused.to_ply(publish_path)
+                                          gate, published, stats, seconds, cloud.nbytes)))
+    (fused, gate, published), _ = _publish(cloud, publish_path)
     out_q.put(("result", FusionResult(fused, cloud.naive_cloud(), gate, published, cloud.history, publish_times,
                                       cloud.nbytes)))
+
+
+def _publish(cloud: SemanticCloud, publish_path: str | None) -> tuple[tuple, float]:
+    """The fused cloud (written to publish_path when set) with its gate stats, and the seconds taken."""
+    t0 = time.perf_counter()
+    out = cloud.fused_cloud()
+    if publish_path is not None:
+        out[0].to_ply(publish_path)
+    return out, time.perf_counter() - t0
 
 
 class FusionHelper:
