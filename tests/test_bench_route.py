@@ -1,5 +1,6 @@
 """The long-route benchmark's measurements: process-tree memory from /proc and time per tenth."""
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -10,19 +11,21 @@ from arborsplat_ti.bench.route import _tenths, _tree_rss_kb
 
 
 def test_tree_memory_counts_the_children():
-    # a child holding 200 MB: the tree's summed RSS includes it, the parent's own peak does not
-    child = subprocess.Popen([sys.executable, "-c", "import time; b = bytearray(200 * 2**20); "
-                              "b[::4096] = b'x' * len(b[::4096]); time.sleep(30)"])
+    # a small parent whose child holds 200 MB: the tree's summed RSS includes the child, the
+    # parent's own peak (VmHWM) does not
+    hold = "import time; b = bytearray(200 * 2**20); b[::4096] = b'x' * len(b[::4096]); time.sleep(60)"
+    parent = subprocess.Popen([sys.executable, "-c", f"import subprocess, sys; subprocess.run([sys.executable, '-c', {hold!r}])"],
+                              start_new_session=True)
     try:
-        for _ in range(100):
-            hwm, tree = _tree_rss_kb(os.getpid())
-            if tree - hwm > 190 * 1024:
+        for _ in range(300):
+            hwm, tree = _tree_rss_kb(parent.pid)
+            if tree > 200 * 1024:
                 break
-            time.sleep(0.1)
-        assert 0 < hwm and tree - hwm > 190 * 1024
+            time.sleep(0.2)
+        assert 0 < hwm < 100 * 1024 and tree > 200 * 1024
     finally:
-        child.kill()
-        child.wait()
+        os.killpg(parent.pid, signal.SIGKILL)         # the parent and the child
+        parent.wait()
 
 
 def test_tenths_of_a_route():

@@ -512,7 +512,9 @@ def test_a_run_on_ground_truth_poses_writes_the_map_and_resume_equals_uninterrup
                                ["mapper"]["store"]["blocks"]}
     c = _run(sequence, tmp_path / "c", spilled, "ns", resume=True)
     _assert_same_rows(read_map_ply(tmp_path / "a" / "map.ply")[0], read_map_ply(tmp_path / "c" / "map.ply")[0])
-    assert not (tmp_path / "a" / "dormant").exists()                  # within the default budget
+    # within the default budget every block stays in RAM, and checkpoints name each block's file
+    ck = load_checkpoint(tmp_path / "a" / "checkpoint.pt")["mapper"]["store"]["blocks"]
+    assert {p.name for p in (tmp_path / "a" / "dormant").glob("*.pt")} == {b["file"] for b in ck}
     assert a["n_keyframes_train"] == 3 and a["psnr_train_db"] == c["psnr_train_db"]
     assert a["psnr_val_db"] is not None and a["psnr_val_db"] == c["psnr_val_db"]   # held-out renders read the files
     assert a["miou_tv"] is None and a["cloud_struct_miou_fused"] is None     # Ours-NS: no labels, no fusion

@@ -12,8 +12,9 @@ reads /proc every 0.5 s. Reports, as JSON:
 - time per keyframe (the run's main-thread wall time per training keyframe, run.json
   `train_views.extra[].main_s`; the first keyframe, which compiles the kernels, left out): medians
   over the first, middle and last tenth of the keyframes, and last / first;
-- Gaussians in all and at most active, dormant Gaussians held in RAM and spilled to RUN/dormant/,
-  and the bytes per dormant Gaussian in each (RAM: the in-RAM rows' tensors; disk: the files).
+- Gaussians in all and at most active, and where the dormant ones ended (run.json `dormant`): in
+  RAM or only in RUN/dormant/, with bytes per dormant Gaussian in RAM (the in-RAM rows' tensors)
+  and on disk (the block files; every block has one).
 On the CPU backend the device is the host, so device memory is the process's.
 """
 from __future__ import annotations
@@ -26,8 +27,6 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-
-from ..mapping.map_io import load_checkpoint
 
 FRAMES_PER_M = 10          # 10 Hz camera at 1 m/s
 PAGE_KB = 4
@@ -105,19 +104,11 @@ def _tenths(seconds: list[float]) -> dict:
     return {"keyframe_s_median": med, "last_over_first": med["last_tenth"] / med["first_tenth"]}
 
 
-def _dormant(run: Path) -> dict:
-    blocks = load_checkpoint(run / "checkpoint.pt")["mapper"]["store"]["blocks"]
-    in_ram = [b for b in blocks if "file" not in b]
-    n_ram = sum(int(b["n"]) for b in in_ram)
-    n_disk = sum(int(b["n"]) for b in blocks if "file" in b)
-    ram_bytes = sum(t.numel() * t.element_size() for b in in_ram
-                    for part in (b["rows"]["fields"], b["rows"]["exp_avg"], b["rows"]["exp_avg_sq"])
-                    for t in part.values()) + sum(b["rows"]["ids"].numel() * 8 + b["keys"].numel() * 8 for b in in_ram)
-    disk_bytes = sum(p.stat().st_size for p in (run / "dormant").glob("*.pt")) if (run / "dormant").is_dir() else 0
-    n = n_ram + n_disk
-    return {"blocks": len(blocks), "dormant_in_ram": n_ram, "dormant_on_disk": n_disk,
-            "ram_bytes_per_dormant": ram_bytes / n if n else None,
-            "disk_bytes_per_spilled": disk_bytes / n_disk if n_disk else None, "disk_mb": disk_bytes / 2**20}
+def _dormant(summary: dict) -> dict:
+    """Bytes per dormant Gaussian in RAM (the in-RAM rows over all dormant ones) and on disk."""
+    n = summary["gaussians"]
+    return {**summary, "ram_bytes_per_dormant": summary["ram_bytes"] / n if n else None,
+            "disk_bytes_per_dormant": summary["disk_bytes"] / n if n else None}
 
 
 def run(args) -> dict:
@@ -128,9 +119,9 @@ def run(args) -> dict:
         run_dir = Path(tmp) / "run"
         proc = _map(seq, run_dir, args.set)
         metrics = json.loads((run_dir / "metrics.json").read_text())
-        extra = json.loads((run_dir / "run.json").read_text())["train_views"]["extra"]
-        seconds = [e["main_s"] for e in extra[1:]]
-        dormant = _dormant(run_dir)
+        info = json.loads((run_dir / "run.json").read_text())
+        seconds = [e["main_s"] for e in info["train_views"]["extra"][1:]]
+        dormant = _dormant(info["dormant"])
     return {
         "benchmark": "route", "length_m": args.length_m, "sequence": str(seq), "size": [args.width, args.height],
         "overrides": args.set, "keyframes": metrics["n_keyframes_train"], "n_gaussians": metrics["n_gaussians"],

@@ -8,11 +8,14 @@ live in SPILL_DIR/<token>-<n>.pt (torch.save, tensors only) and are read back on
 or a rendered view meets its box. Past `ram_budget_bytes` of in-RAM rows, the blocks a keyframe
 met longest ago are spilled first, so the region around the robot stays in RAM.
 
-Files are immutable: a spilled block that loses returning rows is replaced by a new in-RAM block
-and its file becomes garbage. A checkpoint names the files it holds, so garbage is deleted only by
-`commit()`, which the run calls after a checkpoint is on disk (a crash before that resumes from the
-old checkpoint, whose files are all still there). File names carry a token drawn per process, so a
-new run never overwrites a file an older checkpoint in the same folder names.
+Files are immutable, and with a spill folder every block gets one, once: a checkpoint writes the
+files of blocks that have none yet and then names files only (so a checkpoint costs the active
+set and the blocks new since the last one, not the whole map), and spilling a block that has its
+file only drops its rows from RAM. A block that loses returning rows is replaced by a new block
+and its file becomes garbage, deleted only by `commit()`, which the run calls after a checkpoint
+is on disk (a crash before that resumes from the old checkpoint, whose files are all still
+there). File names carry a token drawn per process, so a new run never overwrites a file an
+older checkpoint in the same folder names. A resumed run starts with every block on disk.
 
 Spilling changes no value: rows go through torch.save in float32 and come back bit for bit, and
 blocks keep their order, so a run with everything spilled maps exactly what an in-RAM run maps.
@@ -43,7 +46,7 @@ class DormantBlock:
     max_scale_m: float             # largest exp(log_scale) of any row: how far one reaches beyond the box
     rows: Rows | None              # in RAM, or None when spilled
     keys: torch.Tensor | None      # (n,) int64 voxel keys of the means (fixed while dormant), or None
-    file: str | None = None        # spill file name, while spilled
+    file: str | None = None        # its file in the spill folder, once written
     last_met: int = 0              # activation count when a keyframe last met the block
 
     def nbytes(self) -> int:
@@ -73,6 +76,13 @@ class DormantSet:
 
     def disk_bytes(self) -> int:
         return sum((self.spill_dir / b.file).stat().st_size for b in self.blocks if b.file is not None)
+
+    def summary(self) -> dict:
+        """Where the dormant Gaussians are (run.json `dormant`)."""
+        n_ram = sum(b.n for b in self.blocks if b.rows is not None)
+        return {"blocks": len(self.blocks), "gaussians": len(self), "in_ram": n_ram, "ram_bytes": self.ram_bytes(),
+                "on_disk_only": len(self) - n_ram, "disk_bytes": self.disk_bytes(),
+                "ram_budget_bytes": None if self.ram_budget_bytes == float("inf") else self.ram_budget_bytes}
 
     # ------------------------------------------------------------------------------------------
     def add(self, rows: Rows, keys: torch.Tensor) -> None:
@@ -149,11 +159,18 @@ class DormantSet:
             self._spill(b)
 
     def _spill(self, b: DormantBlock) -> None:
+        self._write(b)
+        b.rows = b.keys = None
+
+    def _write(self, b: DormantBlock) -> None:
+        """Give an in-RAM block its file (once; the rows stay in RAM)."""
+        if b.file is not None:
+            return
         name = f"{self._token}-{self._files_written:07d}.pt"
         self._files_written += 1
         with atomic_writer(self.spill_dir / name) as f:
             torch.save({"rows": b.rows.to_dict(), "keys": b.keys}, f)
-        b.rows, b.keys, b.file = None, None, name
+        b.file = name
 
     # ------------------------------------------------------------------------------------------
     def commit(self) -> None:
@@ -166,12 +183,14 @@ class DormantSet:
                 path.unlink(missing_ok=True)
 
     def state_dict(self) -> list[dict]:
-        """In-RAM blocks as tensors, spilled ones by file name (the files must stay: see commit)."""
+        """With a spill folder every block by its file name (written now where missing; the files
+        must stay: see commit), else every block as tensors."""
         out = []
         for b in self.blocks:
             d = {"n": b.n, "lo": torch.from_numpy(b.lo), "hi": torch.from_numpy(b.hi),
                  "max_scale_m": b.max_scale_m, "last_met": b.last_met}
-            if b.rows is None:
+            if self.spill_dir is not None:
+                self._write(b)
                 d["file"] = b.file
             else:
                 d.update(rows=b.rows.to_dict(), keys=b.keys)

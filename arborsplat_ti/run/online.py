@@ -373,6 +373,7 @@ class OnlineRun:
             "n_keyframes_val": len(j.tracks["val"].stamps_ns) if "val" in j.tracks else 0,
             "n_gaussians": len(self.mapper.store) if self.mapper is not None else 0,
             "max_active_gaussians": self.score.peak_active if self.score is not None else 0,
+            "dormant": self.mapper.store.dormant.summary() if self.mapper is not None else None,
             "steps_per_keyframe_median": float(statistics.median(steps)) if steps else 0.0,
             "wall_s": round(wall_s, 3),
             "fusion_ms_per_keyframe_median": (round(1e3 * float(np.median(fusion.keyframe_seconds())), 3)
