@@ -224,7 +224,7 @@ def _bench(a) -> None:
 
     if a.name not in subcommands():
         raise ValueError(f"unknown benchmark {a.name!r}; choose from {', '.join(subcommands())}")
-    module = importlib.import_module(f"arborsplat_ti.bench.{a.name}")
+    module = importlib.import_module(f"arborsplat_ti.bench.{a.name.replace('-', '_')}")
     parser = argparse.ArgumentParser(prog=f"arborsplat bench {a.name}",
                                      description=(module.__doc__ or "").strip().splitlines()[0])
     module.add_arguments(parser)

@@ -1,6 +1,7 @@
 """Benchmarks behind ``tools/bench.py <subcommand>``.
 
-Every public module of this package is a subcommand of the same name: it provides
+Every public module of this package is a subcommand of the same name (``_`` written ``-``,
+``cuda_check`` is ``cuda-check``): it provides
 ``add_arguments(parser)`` (its own options) and ``run(args) -> dict`` (the JSON-ready report).
 Adding a benchmark (``map``, ``pipeline``, ``generate``, ...) is writing its module here; only the
 chosen subcommand's module is imported.
@@ -18,8 +19,9 @@ from collections.abc import Callable
 
 
 def subcommands() -> list[str]:
-    """Names of the benchmark modules (without importing them)."""
-    return sorted(m.name for m in pkgutil.iter_modules(__path__) if not m.name.startswith("_"))
+    """Subcommand names of the benchmark modules (without importing them)."""
+    return sorted(m.name.replace("_", "-") for m in pkgutil.iter_modules(__path__)
+                  if not m.name.startswith("_"))
 
 
 def cpu_peak_flops() -> dict:
