@@ -104,7 +104,8 @@ def taichi_environment(wheels: Path, site: Path, deadline: float) -> tuple[dict,
     if not found:
         raise FileNotFoundError(f"{wheels}: no taichi wheel for {tag} (taichi is not installed); "
                                 "see docs/cuda_check.md")
-    wheel_files = sorted(wheels.glob("*.whl"))
+    # This Python's compiled wheels and the pure-Python ones (a folder may hold several Pythons').
+    wheel_files = sorted(w for w in wheels.glob("*.whl") if f"-{tag}-" in w.name or "py3-none" in w.name)
     t0 = time.perf_counter()
     # --no-deps: numpy comes from this machine; taichi's pure-Python dependencies from the folder.
     cmd = [sys.executable, "-m", "pip", "install", "--no-index", "--no-deps", "--quiet",
