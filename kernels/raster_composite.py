@@ -81,50 +81,37 @@ class CompositeStats:
         return int(self.tile_pairs_backward.sum())
 
 
-# --- feature vectors: colour (3) | logits (C) | depth (1), split over three arrays ---
+# --- feature vectors: colour (3) | logits (C) | depth (1), packed as the last axis of one array
+# ((N, F) per Gaussian, (H, W, F) per pixel) so that a pair's F channels are adjacent in memory ---
 
 @ti.func
-def _gauss_features(colors: ti.template(), logits: ti.template(), depths: ti.template(), g,
-                    C: ti.template()):
-    fv = ti.Vector.zero(ti.f32, C + 4)
-    for f in ti.static(range(3)):
-        fv[f] = colors[g, f]
-    for c in ti.static(range(C)):
-        fv[3 + c] = logits[g, c]
-    fv[C + 3] = depths[g]
+def _load(arr: ti.template(), g, F: ti.template()):
+    """The F channels of row g of an (N, F) array."""
+    fv = ti.Vector.zero(ti.f32, F)
+    for f in ti.static(range(F)):
+        fv[f] = arr[g, f]
     return fv
 
 
 @ti.func
-def _pixel_features(color: ti.template(), logits: ti.template(), depth: ti.template(), i, j,
-                    C: ti.template()):
-    fv = ti.Vector.zero(ti.f32, C + 4)
-    for f in ti.static(range(3)):
-        fv[f] = color[i, j, f]
-    for c in ti.static(range(C)):
-        fv[3 + c] = logits[i, j, c]
-    fv[C + 3] = depth[i, j]
+def _load_pixel(img: ti.template(), i, j, F: ti.template()):
+    """The F channels of pixel (i, j) of an (H, W, F) array."""
+    fv = ti.Vector.zero(ti.f32, F)
+    for f in ti.static(range(F)):
+        fv[f] = img[i, j, f]
     return fv
 
 
 @ti.func
-def _store_pixel(color: ti.template(), logits: ti.template(), depth: ti.template(), i, j, fv,
-                 C: ti.template()):
-    for f in ti.static(range(3)):
-        color[i, j, f] = fv[f]
-    for c in ti.static(range(C)):
-        logits[i, j, c] = fv[3 + c]
-    depth[i, j] = fv[C + 3]
+def _store_pixel(img: ti.template(), i, j, fv, F: ti.template()):
+    for f in ti.static(range(F)):
+        img[i, j, f] = fv[f]
 
 
 @ti.func
-def _atomic_add_gauss(colors: ti.template(), logits: ti.template(), depths: ti.template(), g, fv,
-                      C: ti.template()):
-    for f in ti.static(range(3)):
-        colors[g, f] += fv[f]
-    for c in ti.static(range(C)):
-        logits[g, c] += fv[3 + c]
-    depths[g] += fv[C + 3]
+def _atomic_add_row(arr: ti.template(), g, fv, F: ti.template()):
+    for f in ti.static(range(F)):
+        arr[g, f] += fv[f]
 
 
 # --- per-pair math shared by both schedules ---
@@ -179,49 +166,44 @@ def _row_span(mx, my, ca, cb, cc, s_span, i, c_lo, c_hi):
 
 
 @ti.func
-def _finish_pixel(out_color: ti.template(), alpha: ti.template(), t_final: ti.template(),
+def _finish_pixel(out_feat: ti.template(), alpha: ti.template(), t_final: ti.template(),
                   background: ti.template(), i, j, t):
     """Store T_final and alpha = 1 - T_final, and add T_final * background to the colour."""
     t_final[i, j] = t
     alpha[i, j] = 1.0 - t
     for f in ti.static(range(3)):
-        out_color[i, j, f] = out_color[i, j, f] + t * background[f]  # not `+=`: no atomic needed
+        out_feat[i, j, f] = out_feat[i, j, f] + t * background[f]  # not `+=`: no atomic needed
 
 
 @ti.func
-def _pixel_backward_constants(out_color: ti.template(), out_logits: ti.template(),
-                              out_depth: ti.template(), t_final: ti.template(),
-                              background: ti.template(), v_color: ti.template(),
-                              v_logits: ti.template(), v_depth: ti.template(),
-                              v_alpha: ti.template(), i, j, C: ti.template()):
+def _pixel_backward_constants(out_feat: ti.template(), t_final: ti.template(),
+                              background: ti.template(), v_feat: ti.template(),
+                              v_alpha: ti.template(), i, j, F: ti.template()):
     """Per-pixel constants of the backward: (v, P = v . composited features, dL/dA_total * T_final).
 
     The colour output holds T_final * background, so it is removed from P and its dependence on
     A (colour = ... + (1 - A) background) is folded into dL/dA.
     """
-    v_f = _pixel_features(v_color, v_logits, v_depth, i, j, C)
+    v_f = _load_pixel(v_feat, i, j, F)
     t_fin = t_final[i, j]
     v_bg = 0.0
     for f in ti.static(range(3)):
         v_bg += background[f] * v_f[f]
-    p = v_f.dot(_pixel_features(out_color, out_logits, out_depth, i, j, C)) - t_fin * v_bg
+    p = v_f.dot(_load_pixel(out_feat, i, j, F)) - t_fin * v_bg
     return v_f, p, (v_alpha[i, j] - v_bg) * t_fin
 
 
 @ti.func
 def _zero_gauss_grads(v_means2d: ti.template(), v_conics: ti.template(),
-                      v_opacities: ti.template(), v_colors: ti.template(),
-                      v_logits_g: ti.template(), v_depths: ti.template(), C: ti.template()):
+                      v_opacities: ti.template(), v_feats: ti.template(), F: ti.template()):
     for g in range(v_opacities.shape[0]):
         for d in ti.static(range(2)):
             v_means2d[g, d] = 0.0
         for d in ti.static(range(3)):
             v_conics[g, d] = 0.0
-            v_colors[g, d] = 0.0
-        for c in ti.static(range(C)):
-            v_logits_g[g, c] = 0.0
+        for f in ti.static(range(F)):
+            v_feats[g, f] = 0.0
         v_opacities[g] = 0.0
-        v_depths[g] = 0.0
 
 
 @ti.func
@@ -235,12 +217,11 @@ def _tile_bounds(tile, tiles_x, height, width):
 
 @ti.kernel
 def _fwd_tiles(
-    means2d: _f32_2, conics: _f32_2, opacities: _f32_1,
-    colors: _f32_2, logits: _f32_2, depths: _f32_1,
+    means2d: _f32_2, conics: _f32_2, opacities: _f32_1, feats: _f32_2,
     rects: _i32_2, gauss_ids: _i32_1, tile_offsets: _i32_1, tiles_x: ti.i32, alpha_max: ti.f32,
     background: _f32_1,
-    out_color: _f32_3, out_logits: _f32_3, out_depth: _f32_2, alpha: _f32_2, t_final: _f32_2,
-    last: _i32_2, pairs: _i32_1, C: ti.template(),
+    out_feat: _f32_3, alpha: _f32_2, t_final: _f32_2, last: _i32_2, pairs: _i32_1,
+    F: ti.template(),
 ):
     height, width = t_final.shape[0], t_final.shape[1]
     ti.loop_config(block_dim=1)  # tiles have very uneven cost: hand them out one at a time
@@ -249,7 +230,7 @@ def _fwd_tiles(
         for i, j in ti.ndrange((i0, i1), (j0, j1)):
             t_final[i, j] = 1.0
             last[i, j] = -1
-            _store_pixel(out_color, out_logits, out_depth, i, j, ti.Vector.zero(ti.f32, C + 4), C)
+            _store_pixel(out_feat, i, j, ti.Vector.zero(ti.f32, F), F)
         remaining = (i1 - i0) * (j1 - j0)
         n_eval = 0
         for k in range(tile_offsets[tile], tile_offsets[tile + 1]):
@@ -260,7 +241,7 @@ def _fwd_tiles(
             ca, cb, cc = conics[g, 0], conics[g, 1], conics[g, 2]
             o = opacities[g]
             s_span = span_sigma(o)
-            fv = _gauss_features(colors, logits, depths, g, C)
+            fv = _load(feats, g, F)
             c_lo, c_hi = ti.max(rects[g, 0], j0), ti.min(rects[g, 2], j1 - 1)
             for i in range(ti.max(rects[g, 1], i0), ti.min(rects[g, 3], i1 - 1) + 1):
                 lo, hi = _row_span(mx, my, ca, cb, cc, s_span, i, c_lo, c_hi)
@@ -279,31 +260,27 @@ def _fwd_tiles(
                             else:
                                 # Plain read-add-write (`+=` on an ndarray would compile to an
                                 # atomic add, needless: this thread owns the tile's pixels).
-                                acc = _pixel_features(out_color, out_logits, out_depth, i, j, C)
-                                _store_pixel(out_color, out_logits, out_depth, i, j,
-                                             acc + (a * t) * fv, C)
+                                _store_pixel(out_feat, i, j,
+                                             _load_pixel(out_feat, i, j, F) + (a * t) * fv, F)
                                 t_final[i, j] = next_t
                                 last[i, j] = k
         pairs[tile] = n_eval
         for i, j in ti.ndrange((i0, i1), (j0, j1)):
-            _finish_pixel(out_color, alpha, t_final, background, i, j, ti.abs(t_final[i, j]))
+            _finish_pixel(out_feat, alpha, t_final, background, i, j, ti.abs(t_final[i, j]))
 
 
 @ti.kernel
 def _bwd_tiles(
-    means2d: _f32_2, conics: _f32_2, opacities: _f32_1,
-    colors: _f32_2, logits: _f32_2, depths: _f32_1,
+    means2d: _f32_2, conics: _f32_2, opacities: _f32_1, feats: _f32_2,
     rects: _i32_2, gauss_ids: _i32_1, tile_offsets: _i32_1, tiles_x: ti.i32, alpha_max: ti.f32,
     background: _f32_1,
-    out_color: _f32_3, out_logits: _f32_3, out_depth: _f32_2, t_final: _f32_2, last: _i32_2,
-    v_color: _f32_3, v_logits: _f32_3, v_depth: _f32_2, v_alpha: _f32_2,
+    out_feat: _f32_3, t_final: _f32_2, last: _i32_2, v_feat: _f32_3, v_alpha: _f32_2,
     state: _f32_3,
-    v_means2d: _f32_2, v_conics: _f32_2, v_opacities: _f32_1,
-    v_colors: _f32_2, v_logits_g: _f32_2, v_depths: _f32_1,
-    pairs: _i32_1, C: ti.template(),
+    v_means2d: _f32_2, v_conics: _f32_2, v_opacities: _f32_1, v_feats: _f32_2,
+    pairs: _i32_1, F: ti.template(),
 ):
     height, width = t_final.shape[0], t_final.shape[1]
-    _zero_gauss_grads(v_means2d, v_conics, v_opacities, v_colors, v_logits_g, v_depths, C)
+    _zero_gauss_grads(v_means2d, v_conics, v_opacities, v_feats, F)
     ti.loop_config(block_dim=1)
     for tile in range(tile_offsets.shape[0] - 1):
         i0, i1, j0, j1 = _tile_bounds(tile, tiles_x, height, width)
@@ -311,10 +288,8 @@ def _bwd_tiles(
         k_hi = start - 1
         # Per-pixel state: T in front of the current pair, Q, P, dL/dA * T_final.
         for i, j in ti.ndrange((i0, i1), (j0, j1)):
-            _, p, v_a_tf = _pixel_backward_constants(
-                out_color, out_logits, out_depth, t_final, background, v_color, v_logits, v_depth,
-                v_alpha, i, j, C,
-            )
+            _, p, v_a_tf = _pixel_backward_constants(out_feat, t_final, background, v_feat,
+                                                     v_alpha, i, j, F)
             state[i, j, 0] = 1.0
             state[i, j, 1] = 0.0
             state[i, j, 2] = p
@@ -327,8 +302,8 @@ def _bwd_tiles(
             ca, cb, cc = conics[g, 0], conics[g, 1], conics[g, 2]
             o = opacities[g]
             s_span = span_sigma(o)
-            fv = _gauss_features(colors, logits, depths, g, C)
-            acc_f = ti.Vector.zero(ti.f32, C + 4)
+            fv = _load(feats, g, F)
+            acc_f = ti.Vector.zero(ti.f32, F)
             acc_c = ti.math.vec3(0.0)
             acc_m = ti.math.vec2(0.0)
             acc_o = 0.0
@@ -344,7 +319,7 @@ def _bwd_tiles(
                         )
                         if sigma >= 0.0 and alpha >= ALPHA_MIN:
                             touched = 1
-                            v_f = _pixel_features(v_color, v_logits, v_depth, i, j, C)
+                            v_f = _load_pixel(v_feat, i, j, F)
                             t = state[i, j, 0]
                             w, q, v_sigma, v_o = _pair_grad(
                                 t, state[i, j, 1], state[i, j, 2], state[i, j, 3], alpha, vis, o,
@@ -362,7 +337,7 @@ def _bwd_tiles(
                 for d in ti.static(range(3)):
                     v_conics[g, d] += acc_c[d]
                 v_opacities[g] += acc_o
-                _atomic_add_gauss(v_colors, v_logits_g, v_depths, g, acc_f, C)
+                _atomic_add_row(v_feats, g, acc_f, F)
         pairs[tile] = n_eval
 
 
@@ -370,12 +345,11 @@ def _bwd_tiles(
 
 @ti.kernel
 def _fwd_pixels(
-    means2d: _f32_2, conics: _f32_2, opacities: _f32_1,
-    colors: _f32_2, logits: _f32_2, depths: _f32_1,
+    means2d: _f32_2, conics: _f32_2, opacities: _f32_1, feats: _f32_2,
     gauss_ids: _i32_1, tile_offsets: _i32_1, tiles_x: ti.i32, alpha_max: ti.f32,
     background: _f32_1,
-    out_color: _f32_3, out_logits: _f32_3, out_depth: _f32_2, alpha: _f32_2, t_final: _f32_2,
-    last: _i32_2, pairs: _i32_1, C: ti.template(),
+    out_feat: _f32_3, alpha: _f32_2, t_final: _f32_2, last: _i32_2, pairs: _i32_1,
+    F: ti.template(),
 ):
     height, width = t_final.shape[0], t_final.shape[1]
     for tile, local in ti.ndrange(tile_offsets.shape[0] - 1, TILE * TILE):
@@ -384,7 +358,7 @@ def _fwd_pixels(
         if i >= height or j >= width:
             continue
         t = 1.0
-        acc = ti.Vector.zero(ti.f32, C + 4)
+        acc = ti.Vector.zero(ti.f32, F)
         cur = -1
         n_eval = 0
         for k in range(tile_offsets[tile], tile_offsets[tile + 1]):
@@ -399,38 +373,33 @@ def _fwd_pixels(
             next_t = t * (1.0 - a)
             if next_t <= T_MIN:
                 break
-            acc += a * t * _gauss_features(colors, logits, depths, g, C)
+            acc += a * t * _load(feats, g, F)
             t = next_t
             cur = k
-        _store_pixel(out_color, out_logits, out_depth, i, j, acc, C)
-        _finish_pixel(out_color, alpha, t_final, background, i, j, t)
+        _store_pixel(out_feat, i, j, acc, F)
+        _finish_pixel(out_feat, alpha, t_final, background, i, j, t)
         last[i, j] = cur
         pairs[tile] += n_eval
 
 
 @ti.kernel
 def _bwd_pixels(
-    means2d: _f32_2, conics: _f32_2, opacities: _f32_1,
-    colors: _f32_2, logits: _f32_2, depths: _f32_1,
+    means2d: _f32_2, conics: _f32_2, opacities: _f32_1, feats: _f32_2,
     gauss_ids: _i32_1, tile_offsets: _i32_1, tiles_x: ti.i32, alpha_max: ti.f32,
     background: _f32_1,
-    out_color: _f32_3, out_logits: _f32_3, out_depth: _f32_2, t_final: _f32_2, last: _i32_2,
-    v_color: _f32_3, v_logits: _f32_3, v_depth: _f32_2, v_alpha: _f32_2,
-    v_means2d: _f32_2, v_conics: _f32_2, v_opacities: _f32_1,
-    v_colors: _f32_2, v_logits_g: _f32_2, v_depths: _f32_1,
-    pairs: _i32_1, C: ti.template(),
+    out_feat: _f32_3, t_final: _f32_2, last: _i32_2, v_feat: _f32_3, v_alpha: _f32_2,
+    v_means2d: _f32_2, v_conics: _f32_2, v_opacities: _f32_1, v_feats: _f32_2,
+    pairs: _i32_1, F: ti.template(),
 ):
     height, width = t_final.shape[0], t_final.shape[1]
-    _zero_gauss_grads(v_means2d, v_conics, v_opacities, v_colors, v_logits_g, v_depths, C)
+    _zero_gauss_grads(v_means2d, v_conics, v_opacities, v_feats, F)
     for tile, local in ti.ndrange(tile_offsets.shape[0] - 1, TILE * TILE):
         i = (tile // tiles_x) * TILE + local // TILE
         j = (tile % tiles_x) * TILE + local % TILE
         if i >= height or j >= width:
             continue
-        v_f, p, v_a_tf = _pixel_backward_constants(
-            out_color, out_logits, out_depth, t_final, background, v_color, v_logits, v_depth,
-            v_alpha, i, j, C,
-        )
+        v_f, p, v_a_tf = _pixel_backward_constants(out_feat, t_final, background, v_feat,
+                                                   v_alpha, i, j, F)
         t = 1.0
         q = 0.0
         n_eval = 0
@@ -444,12 +413,11 @@ def _bwd_pixels(
             )
             if sigma < 0.0 or a < ALPHA_MIN:
                 continue
-            fv = _gauss_features(colors, logits, depths, g, C)
             w, q_incl, v_sigma, v_o = _pair_grad(t, q, p, v_a_tf, a, vis, o, alpha_max,
-                                                 fv.dot(v_f))
+                                                 _load(feats, g, F).dot(v_f))
             q = q_incl
             t *= 1.0 - a
-            _atomic_add_gauss(v_colors, v_logits_g, v_depths, g, w * v_f, C)
+            _atomic_add_row(v_feats, g, w * v_f, F)
             v_opacities[g] += v_o
             v_conics[g, 0] += v_sigma * 0.5 * dx * dx
             v_conics[g, 1] += v_sigma * dx * dy
@@ -468,49 +436,50 @@ class Composite(torch.autograd.Function):
         tiles_x, width, height, alpha_max, background, schedule, stats, means2d_grad,
     ):
         # Taichi allocates a .grad for every tensor argument that requires grad: pass detached views.
-        gauss = tuple(t.detach() for t in (means2d, conics, opacities, colors, logits, depths))
+        geometry = tuple(t.detach() for t in (means2d, conics, opacities))
+        feats = torch.cat([colors.detach(), logits.detach(), depths.detach()[:, None]], 1)
         dev = means2d.device
-        n_cls = logits.shape[1]
+        n_feat = feats.shape[1]
         # Every output pixel is written by the kernels: no torch fills on the hot path.
-        out_color = torch.empty((height, width, 3), dtype=torch.float32, device=dev)
-        out_logits = torch.empty((height, width, n_cls), dtype=torch.float32, device=dev)
-        out_depth = torch.empty((height, width), dtype=torch.float32, device=dev)
+        out_feat = torch.empty((height, width, n_feat), dtype=torch.float32, device=dev)
         alpha = torch.empty((height, width), dtype=torch.float32, device=dev)
         t_final = torch.empty((height, width), dtype=torch.float32, device=dev)
         last = torch.empty((height, width), dtype=torch.int32, device=dev)
         if schedule == "tiles":
-            _fwd_tiles(*gauss, rects, gauss_ids, tile_offsets, tiles_x, alpha_max, background,
-                       out_color, out_logits, out_depth, alpha, t_final, last,
-                       stats.tile_pairs_forward, n_cls)
+            _fwd_tiles(*geometry, feats, rects, gauss_ids, tile_offsets, tiles_x, alpha_max,
+                       background, out_feat, alpha, t_final, last, stats.tile_pairs_forward, n_feat)
         else:
-            _fwd_pixels(*gauss, gauss_ids, tile_offsets, tiles_x, alpha_max, background,
-                        out_color, out_logits, out_depth, alpha, t_final, last,
-                        stats.tile_pairs_forward, n_cls)
-        ctx.save_for_backward(*gauss, rects, gauss_ids, tile_offsets, background, out_color,
-                              out_logits, out_depth, t_final, last)
-        ctx.config = (tiles_x, alpha_max, schedule, stats, means2d_grad)
-        return out_color, out_logits, out_depth, alpha
+            _fwd_pixels(*geometry, feats, gauss_ids, tile_offsets, tiles_x, alpha_max, background,
+                        out_feat, alpha, t_final, last, stats.tile_pairs_forward, n_feat)
+        ctx.save_for_backward(*geometry, feats, rects, gauss_ids, tile_offsets, background,
+                              out_feat, t_final, last)
+        ctx.config = (tiles_x, alpha_max, schedule, stats, means2d_grad, logits.shape[1])
+        n_cls = logits.shape[1]
+        return (out_feat[..., :3].contiguous(), out_feat[..., 3:3 + n_cls].contiguous(),
+                out_feat[..., 3 + n_cls].contiguous(), alpha)
 
     @staticmethod
     def backward(ctx, v_color, v_logits, v_depth, v_alpha):
         saved = ctx.saved_tensors
-        gauss, (rects, gauss_ids, tile_offsets, background) = saved[:6], saved[6:10]
-        outputs = tuple(t.detach() for t in saved[10:])  # the forward's outputs require grad
-        tiles_x, alpha_max, schedule, stats, means2d_grad = ctx.config
-        n_cls = gauss[4].shape[1]
-        grads = tuple(torch.empty_like(t) for t in gauss)  # zeroed by the kernels
-        upstream = tuple(t.contiguous() for t in (v_color, v_logits, v_depth, v_alpha))
+        geometry, feats, (rects, gauss_ids, tile_offsets, background) = saved[:3], saved[3], saved[4:8]
+        out_feat, t_final, last = saved[8:]
+        tiles_x, alpha_max, schedule, stats, means2d_grad, n_cls = ctx.config
+        v_feat = torch.cat([v_color, v_logits, v_depth[..., None]], -1)
+        grads = tuple(torch.empty_like(t) for t in geometry + (feats,))  # zeroed by the kernels
         if schedule == "tiles":
             h, w = v_alpha.shape
             state = torch.empty((h, w, 4), dtype=torch.float32, device=v_alpha.device)
-            _bwd_tiles(*gauss, rects, gauss_ids, tile_offsets, tiles_x, alpha_max, background,
-                       *outputs, *upstream, state, *grads, stats.tile_pairs_backward, n_cls)
+            _bwd_tiles(*geometry, feats, rects, gauss_ids, tile_offsets, tiles_x, alpha_max,
+                       background, out_feat, t_final, last, v_feat, v_alpha.contiguous(), state,
+                       *grads, stats.tile_pairs_backward, feats.shape[1])
         else:
             stats.tile_pairs_backward.zero_()
-            _bwd_pixels(*gauss, gauss_ids, tile_offsets, tiles_x, alpha_max, background,
-                        *outputs, *upstream, *grads, stats.tile_pairs_backward, n_cls)
+            _bwd_pixels(*geometry, feats, gauss_ids, tile_offsets, tiles_x, alpha_max, background,
+                        out_feat, t_final, last, v_feat, v_alpha.contiguous(), *grads,
+                        stats.tile_pairs_backward, feats.shape[1])
         means2d_grad.add_(grads[0])
-        return grads + (None,) * 11
+        v_feats = grads[3]
+        return (*grads[:3], v_feats[:, :3], v_feats[:, 3:3 + n_cls], v_feats[:, 3 + n_cls]) + (None,) * 11
 
 
 def composite(
