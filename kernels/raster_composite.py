@@ -215,6 +215,24 @@ def _tile_bounds(tile, tiles_x, height, width):
 
 # --- "tiles" schedule (CPU) ---
 
+PARTIAL_COLUMNS = 6
+"""Columns of a per-intersection gradient row before the F feature columns: d means2d (2),
+d conics (3), d opacity (1)."""
+
+
+@ti.func
+def _store_partial(partial: ti.template(), k, acc_m, acc_c, acc_o, acc_f, F: ti.template()):
+    """Row k (one (tile, Gaussian) intersection) of the tiles backward's gradients: plain stores,
+    as every row has one writer; the rows of one Gaussian are summed afterwards."""
+    for d in ti.static(range(2)):
+        partial[k, d] = acc_m[d]
+    for d in ti.static(range(3)):
+        partial[k, 2 + d] = acc_c[d]
+    partial[k, 5] = acc_o
+    for f in ti.static(range(F)):
+        partial[k, PARTIAL_COLUMNS + f] = acc_f[f]
+
+
 @ti.kernel
 def _fwd_tiles(
     means2d: _f32_2, conics: _f32_2, opacities: _f32_1, feats: _f32_2,
@@ -275,12 +293,9 @@ def _bwd_tiles(
     rects: _i32_2, gauss_ids: _i32_1, tile_offsets: _i32_1, tiles_x: ti.i32, alpha_max: ti.f32,
     background: _f32_1,
     out_feat: _f32_3, t_final: _f32_2, last: _i32_2, v_feat: _f32_3, v_alpha: _f32_2,
-    state: _f32_3,
-    v_means2d: _f32_2, v_conics: _f32_2, v_opacities: _f32_1, v_feats: _f32_2,
-    pairs: _i32_1, F: ti.template(),
+    state: _f32_3, partial: _f32_2, pairs: _i32_1, F: ti.template(),
 ):
     height, width = t_final.shape[0], t_final.shape[1]
-    _zero_gauss_grads(v_means2d, v_conics, v_opacities, v_feats, F)
     ti.loop_config(block_dim=1)
     for tile in range(tile_offsets.shape[0] - 1):
         i0, i1, j0, j1 = _tile_bounds(tile, tiles_x, height, width)
@@ -307,7 +322,6 @@ def _bwd_tiles(
             acc_c = ti.math.vec3(0.0)
             acc_m = ti.math.vec2(0.0)
             acc_o = 0.0
-            touched = 0
             c_lo, c_hi = ti.max(rects[g, 0], j0), ti.min(rects[g, 2], j1 - 1)
             for i in range(ti.max(rects[g, 1], i0), ti.min(rects[g, 3], i1 - 1) + 1):
                 lo, hi = _row_span(mx, my, ca, cb, cc, s_span, i, c_lo, c_hi)
@@ -318,7 +332,6 @@ def _bwd_tiles(
                             mx, my, ca, cb, cc, o, j + 0.5, i + 0.5, alpha_max
                         )
                         if sigma >= 0.0 and alpha >= ALPHA_MIN:
-                            touched = 1
                             v_f = _load_pixel(v_feat, i, j, F)
                             t = state[i, j, 0]
                             w, q, v_sigma, v_o = _pair_grad(
@@ -331,13 +344,10 @@ def _bwd_tiles(
                             acc_o += v_o
                             acc_c += v_sigma * ti.math.vec3(0.5 * dx * dx, dx * dy, 0.5 * dy * dy)
                             acc_m += v_sigma * ti.math.vec2(ca * dx + cb * dy, cb * dx + cc * dy)
-            if touched:
-                v_means2d[g, 0] += acc_m[0]
-                v_means2d[g, 1] += acc_m[1]
-                for d in ti.static(range(3)):
-                    v_conics[g, d] += acc_c[d]
-                v_opacities[g] += acc_o
-                _atomic_add_row(v_feats, g, acc_f, F)
+            _store_partial(partial, k, acc_m, acc_c, acc_o, acc_f, F)
+        for k in range(k_hi + 1, tile_offsets[tile + 1]):   # behind every pixel's last pair
+            _store_partial(partial, k, ti.math.vec2(0.0), ti.math.vec3(0.0), 0.0,
+                           ti.Vector.zero(ti.f32, F), F)
         pairs[tile] = n_eval
 
 
@@ -465,14 +475,22 @@ class Composite(torch.autograd.Function):
         out_feat, t_final, last = saved[8:]
         tiles_x, alpha_max, schedule, stats, means2d_grad, n_cls = ctx.config
         v_feat = torch.cat([v_color, v_logits, v_depth[..., None]], -1)
-        grads = tuple(torch.empty_like(t) for t in geometry + (feats,))  # zeroed by the kernels
         if schedule == "tiles":
             h, w = v_alpha.shape
+            n_feat = feats.shape[1]
             state = torch.empty((h, w, 4), dtype=torch.float32, device=v_alpha.device)
+            partial = torch.empty((gauss_ids.shape[0], PARTIAL_COLUMNS + n_feat),
+                                  dtype=torch.float32, device=v_alpha.device)
             _bwd_tiles(*geometry, feats, rects, gauss_ids, tile_offsets, tiles_x, alpha_max,
                        background, out_feat, t_final, last, v_feat, v_alpha.contiguous(), state,
-                       *grads, stats.tile_pairs_backward, feats.shape[1])
+                       partial, stats.tile_pairs_backward, n_feat)
+            # One reduction instead of float atomics (compare-and-swap loops on the CPU) per
+            # (Gaussian, tile); the sums no longer depend on thread timing.
+            summed = partial.new_zeros((feats.shape[0], partial.shape[1]))
+            summed.index_add_(0, gauss_ids, partial)
+            grads = (summed[:, :2], summed[:, 2:5], summed[:, 5], summed[:, PARTIAL_COLUMNS:])
         else:
+            grads = tuple(torch.empty_like(t) for t in geometry + (feats,))  # zeroed by the kernel
             stats.tile_pairs_backward.zero_()
             _bwd_pixels(*geometry, feats, gauss_ids, tile_offsets, tiles_x, alpha_max, background,
                         out_feat, t_final, last, v_feat, v_alpha.contiguous(), *grads,
