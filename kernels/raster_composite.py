@@ -32,7 +32,8 @@ to the order of float sums):
   that cannot reach alpha = 1/255 are never evaluated. Per-pixel state lives in the output buffers
   (a tile is cache-resident); a tile stops once all its pixels are saturated. The backward walks the
   list up to the tile's last contributor, sums each Gaussian's gradient over the tile in registers
-  and adds it with one set of atomics per (Gaussian, tile).
+  and stores it as the intersection's row; one serial pass adds each Gaussian's rows (no atomics,
+  so the CPU's gradients do not depend on thread timing).
 - ``"pixels"`` (CUDA): one thread per pixel, numbered tile by tile so that a warp shares a list,
   walks its tile's whole list (gsplat without shared memory); the backward stops at the pixel's last
   contributor and adds per-pair atomics.
@@ -351,6 +352,16 @@ def _bwd_tiles(
         pairs[tile] = n_eval
 
 
+@ti.kernel
+def _sum_partials(partial: _f32_2, gauss_ids: _i32_1, summed: _f32_2):
+    """summed[gauss_ids[k]] += partial[k] for every intersection k, in order of k."""
+    ti.loop_config(serialize=True)  # one thread: plain adds (no atomics), a fixed order of sums
+    for k in range(partial.shape[0]):
+        g = gauss_ids[k]
+        for c in range(partial.shape[1]):
+            summed[g, c] += partial[k, c]
+
+
 # --- "pixels" schedule (CUDA) ---
 
 @ti.kernel
@@ -484,10 +495,10 @@ class Composite(torch.autograd.Function):
             _bwd_tiles(*geometry, feats, rects, gauss_ids, tile_offsets, tiles_x, alpha_max,
                        background, out_feat, t_final, last, v_feat, v_alpha.contiguous(), state,
                        partial, stats.tile_pairs_backward, n_feat)
-            # One reduction instead of float atomics (compare-and-swap loops on the CPU) per
-            # (Gaussian, tile); the sums no longer depend on thread timing.
+            # One serial reduction instead of float atomics (compare-and-swap loops on the CPU)
+            # per (Gaussian, tile): the sums no longer depend on thread timing.
             summed = partial.new_zeros((feats.shape[0], partial.shape[1]))
-            summed.index_add_(0, gauss_ids, partial)
+            _sum_partials(partial, gauss_ids, summed)
             grads = (summed[:, :2], summed[:, 2:5], summed[:, 5], summed[:, PARTIAL_COLUMNS:])
         else:
             grads = tuple(torch.empty_like(t) for t in geometry + (feats,))  # zeroed by the kernel
