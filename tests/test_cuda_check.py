@@ -41,6 +41,12 @@ def test_compare_flags_every_kind_of_mismatch():
     assert not rows["a/ids"]["ok"] and rows["a/ids"]["mismatches"] == 1
     assert not rows["a/shape"]["ok"]
     assert all(r["ok"] for r in cuda_check.compare(ref, ref).values())
+    # One threshold flip in 10^4 elements passes; two do not, nor one beyond 100 x the tolerance.
+    big = torch.linspace(-1.0, 1.0, 10_000)
+    for errors, ok in (((3e-3,), True), ((3e-3, 3e-3), False), ((2e-2,), False)):
+        bad = big.clone()
+        bad[:len(errors)] += torch.tensor(errors)
+        assert cuda_check.compare({"b/x": big}, {"b/x": bad})["b/x"]["ok"] is ok, errors
 
 
 def test_no_taichi_and_no_wheel_is_one_line(tmp_path, monkeypatch, capsys):

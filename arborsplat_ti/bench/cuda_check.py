@@ -40,8 +40,10 @@ import torch
 
 REPO = Path(__file__).resolve().parents[2]
 TOLERANCE = {"forward": 1e-4, "gradient": 1e-3}
-"""Max |device - cpu| / max |cpu| per float tensor: forward outputs, gradients (atomics sum in
-another order on CUDA)."""
+"""|device - cpu| / max |cpu| per float element: forward outputs, gradients (atomics sum in
+another order on CUDA). See `compare` for the few elements allowed beyond it."""
+OUTLIER_SHARE = 1e-4
+"""Share of a tensor's elements allowed beyond TOLERANCE (threshold flips, see `compare`)."""
 
 SIZES = {
     # kernel-check scene (Gaussians, width, height); raster bench scenes; mapper (render size,
@@ -244,7 +246,10 @@ def _voxel_outputs(means: torch.Tensor, device: torch.device) -> dict:
 
 
 def compare(reference: dict, got: dict) -> dict:
-    """Per tensor: integers and bools equal, floats max |error| / max |reference| within TOLERANCE."""
+    """Per tensor: integers and bools equal; floats with |error| / max |reference| within
+    TOLERANCE everywhere but at most OUTLIER_SHARE of the elements, and within 100 x TOLERANCE
+    there (a pair whose alpha lies at the 1/255 test, or whose transmittance lies at the 1e-4
+    stop, can flip with a last-bit difference of exp between devices)."""
     rows = {}
     for name, want in reference.items():
         have = got[name]
@@ -252,13 +257,17 @@ def compare(reference: dict, got: dict) -> dict:
             rows[name] = {"ok": False, "why": f"shape {tuple(have.shape)} != {tuple(want.shape)}"}
         elif not want.is_floating_point():
             rows[name] = {"ok": bool(torch.equal(have, want)), "mismatches": int((have != want).sum())}
-        else:
-            scale = float(want.abs().max()) if want.numel() else 0.0
-            err = float((have.double() - want.double()).abs().max()) if want.numel() else 0.0
+        elif want.numel():
+            scale = float(want.abs().max())
+            rel = (have.double() - want.double()).abs() / (scale if scale > 0 else 1.0)
             tol = TOLERANCE["gradient" if "grad" in name else "forward"]
-            rel = err / scale if scale > 0 else err
-            rows[name] = {"ok": bool(rel <= tol and math.isfinite(rel)), "max_rel_error": rel,
-                          "tolerance": tol}
+            worst = float(rel.max())
+            beyond = int((rel > tol).sum())
+            rows[name] = {"ok": bool(math.isfinite(worst) and worst <= 100 * tol
+                                     and beyond <= OUTLIER_SHARE * want.numel()),
+                          "max_rel_error": worst, "beyond_tolerance": beyond, "tolerance": tol}
+        else:
+            rows[name] = {"ok": True, "max_rel_error": 0.0, "beyond_tolerance": 0}
     return rows
 
 
