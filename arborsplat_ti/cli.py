@@ -8,6 +8,7 @@
     arborsplat render MAP.ply --sequence SEQ ...    render a pose from a saved map
     arborsplat bench NAME ...                       benchmarks (JSON)
     arborsplat experiments ablations|presets ...    the paper's tables
+    arborsplat compare RUN_A RUN_B [--metric M]     B - A with its 95 % paired bootstrap interval
     arborsplat make-orchard --preset P --out SEQ    generate a sequence
     arborsplat import-bag BAG --out SEQ             a ROS 1/ROS 2 bag as one traversal of a sequence
     arborsplat precompute SEQ                       SAM 3 scores and Depth Anything for a sequence
@@ -254,20 +255,75 @@ def _experiments_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--height", type=int, default=300)
     p.add_argument("--data-root", type=Path, default=Path("data/experiments"))
     p.add_argument("--arch", choices=["auto", "cpu", "cuda"], default="auto")
+    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                   help="run each run as a Ray task: on a cluster of this machine (no ADDRESS) or an existing "
+                        "one (auto, HOST:6379, ray://HOST:10001); needs pip install '.[cluster]'")
+    p.add_argument("--cpus-per-run", type=float, default=1.0, help="CPUs a Ray task asks for")
+    p.add_argument("--gpus-per-run", type=float, default=None,
+                   help="GPUs a Ray task asks for (default: 1 where the cluster has GPUs, else 0)")
 
 
 def _experiments(a) -> None:
     from .backend import select_backend
     from .config import DEFAULT_CONFIG, load_run_config
     from .experiments import run_experiments
-    from .run import RunOptions
+    from .run import RunError, RunOptions
+    from .study import StudyRunner
 
+    if a.repeats < 1:
+        raise ValueError(f"--repeats must be at least 1, got {a.repeats}")
     cfg = deterministic(load_run_config(a.config if a.config is not None else DEFAULT_CONFIG, list(a.set)))
-    backend = select_backend(a.arch)
-    opts = RunOptions(steps_per_keyframe=a.steps_per_keyframe or cfg.mapper.steps_per_keyframe,
-                      device=str(backend.device))
-    print(run_experiments(a.out, a.study, cfg, opts, repeats=a.repeats, data_root=a.data_root, frames=a.frames,
-                          val_frames=a.val_frames, width=a.width, height=a.height, variants=tuple(a.variants)))
+    # with Ray each worker starts its own backend; the driver only plans and tabulates
+    device = "cpu" if a.ray is not None else str(select_backend(a.arch).device)
+    opts = RunOptions(steps_per_keyframe=a.steps_per_keyframe or cfg.mapper.steps_per_keyframe, device=device)
+    runner = StudyRunner(a.ray, a.cpus_per_run, a.gpus_per_run, a.arch)
+    result = run_experiments(a.out, a.study, cfg, opts, repeats=a.repeats, data_root=a.data_root, frames=a.frames,
+                             val_frames=a.val_frames, width=a.width, height=a.height, variants=tuple(a.variants),
+                             runner=runner)
+    print(result.table)
+    print(result.summary.text(), file=sys.stderr)
+    if result.summary.failed:
+        raise RunError(f"{len(result.summary.failed)} of {result.summary.total} runs failed (listed above); "
+                       f"the tables in {a.out} hold the others")
+
+
+COMPARED = ("psnr_train_db", "ssim_train", "miou_tv", "struct_miou_tv", "psnr_val_db", "ssim_val", "miou_ho",
+            "struct_miou_ho", "cloud_struct_miou_naive", "cloud_struct_miou_fused")
+
+
+def _compare_arguments(p: argparse.ArgumentParser) -> None:
+    from .evaluation.bootstrap import RESAMPLES
+
+    p.add_argument("run_a", type=Path, help="run folder A (the reference)")
+    p.add_argument("run_b", type=Path, help="run folder B, on the same sequence")
+    p.add_argument("--metric", action="append", default=None, metavar="NAME",
+                   help="a metric as named in metrics.json (iou_tv.trunk for a class); repeatable; default: "
+                        + ", ".join(COMPARED) + " (those both runs have)")
+    p.add_argument("--resamples", type=int, default=RESAMPLES)
+    p.add_argument("--seed", type=int, default=0, help="seed of the resampling")
+
+
+def _compare(a) -> None:
+    from .evaluation.bootstrap import compare
+    from .evaluation.frames import FrameRecords, frame_metric, metric_value
+    from .evaluation.semantic import format_metric
+
+    if a.resamples < 1:
+        raise ValueError(f"--resamples must be at least 1, got {a.resamples}")
+    runs = FrameRecords.load(a.run_a), FrameRecords.load(a.run_b)
+    names = a.metric or [m for m in COMPARED if all(frame_metric(m).group in r.groups for r in runs)]
+    if not names:
+        raise ValueError(f"{a.run_a} and {a.run_b} have no per-frame records in common")
+    print(f"A = {a.run_a}\nB = {a.run_b}\n{a.resamples} paired resamples of the frames (seed {a.seed}), "
+          "95 % percentile interval of B - A")
+    print(f"{'metric':<26} {'A':>8} {'B':>8} {'B - A':>8}  {'95 % interval':<20} frames")
+    for name in names:
+        iv = compare([runs[0]], [runs[1]], name, resamples=a.resamples, seed=a.seed)
+        note = f"  (undefined in {iv.undefined} resamples)" if iv.undefined else ""
+        print(f"{name:<26} {format_metric(metric_value(runs[0], name)):>8} "
+              f"{format_metric(metric_value(runs[1], name)):>8} {format_metric(iv.difference, signed=True):>8}  "
+              f"{'[' + format_metric(iv.low, signed=True) + ', ' + format_metric(iv.high, signed=True) + ']':<20} "
+              f"{iv.frames}{note}")
 
 
 def _make_orchard_arguments(p: argparse.ArgumentParser) -> None:
@@ -440,6 +496,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("name")
     p.add_argument("options", nargs=argparse.REMAINDER, help="options of the benchmark")
     _experiments_arguments(sub.add_parser("experiments", help="the paper's ablation and preset tables"))
+    _compare_arguments(sub.add_parser("compare", help="two runs: the difference of each metric with its 95 % "
+                                                      "paired bootstrap interval over the frames"))
     _make_orchard_arguments(sub.add_parser("make-orchard", help="generate a synthetic orchard sequence"))
     _import_bag_arguments(sub.add_parser("import-bag", help="import a ROS bag as one traversal of a sequence"))
     _precompute_arguments(sub.add_parser("precompute", help="SAM 3 scores and Depth Anything depth for a sequence"))
@@ -461,6 +519,7 @@ def main(argv: list[str] | None = None) -> int:
             _print_run(a.command, a, _run(a))
         else:
             {"evaluate": _evaluate, "render": _render, "bench": _bench, "experiments": _experiments,
+             "compare": _compare,
              "make-orchard": _make_orchard, "import-bag": _import_bag, "precompute": _precompute}[a.command](a)
     except KeyboardInterrupt:
         print(f"interrupted: what was done is in {out}; continue with the same command and --resume",

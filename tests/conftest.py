@@ -1,6 +1,7 @@
 """Shared pytest setup."""
 import os
 import socket
+from pathlib import Path
 
 import pytest
 
@@ -16,3 +17,18 @@ def no_network(monkeypatch):
         raise AssertionError("network access attempted")
     monkeypatch.setattr(socket.socket, "connect", refuse)
     monkeypatch.setattr(socket, "create_connection", refuse)
+
+
+TINY = {"preset": "apple_dormancy", "frames": 40, "val_frames": 12, "width": 64, "height": 40}
+
+
+@pytest.fixture(scope="session")
+def tiny(tmp_path_factory) -> Path:
+    """A short sequence at 64x40 (TINY) for the tests that need a whole run but not its figures
+    (tests/test_pipeline.py, the study runs of tests/test_experiments.py)."""
+    from arborsplat_ti.sim.generate import generate
+
+    out = tmp_path_factory.mktemp("tiny") / "apple"
+    generate(TINY["preset"], out, frames=TINY["frames"], val_frames=TINY["val_frames"], width=TINY["width"],
+             height=TINY["height"], progress=False, jobs=1)
+    return out

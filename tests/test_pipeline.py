@@ -15,7 +15,9 @@ import pytest
 import torch
 
 from arborsplat_ti.backend import select_backend
+from arborsplat_ti.cli import main
 from arborsplat_ti.data.formats import stamp_name
+from arborsplat_ti.evaluation.frames import FrameRecords, metric_value
 from arborsplat_ti.evaluation.run_metrics import HEADLINE, evaluate_run
 from arborsplat_ti.evaluation.trajectory import read_tum
 from arborsplat_ti.fusion.records import SemanticCloudPoints
@@ -104,6 +106,28 @@ def test_evaluate_recomputes(full_run):
         assert again[key] == pytest.approx(m[key], abs=1e-6), key
 
 
+def test_frame_records_reproduce_the_pooled_metrics(full_run, capsys):
+    out, m = full_run
+    rec = FrameRecords.load(out)
+    assert set(rec.groups) == {"tv", "ho", "cloud_naive", "cloud_fused", "cloud_naive_point", "cloud_fused_point"}
+    assert len(rec.groups["tv"]) == m["n_keyframes_train"] and len(rec.groups["ho"]) == m["n_keyframes_val"]
+    assert len(rec.groups["cloud_fused"]) == m["n_keyframes_train"] + m["n_keyframes_val"]
+    six, four = 5.01e-7, 5.01e-5           # metrics.json rounds to 6 (IoU) and 4 (PSNR) decimals
+    for key in ("miou_tv", "struct_miou_tv", "tree_miou_tv", "miou_ho", "struct_miou_ho", "tree_miou_ho",
+                "cloud_struct_miou_naive", "cloud_struct_miou_fused", "cloud_coverage_fused"):
+        assert metric_value(rec, key) == pytest.approx(m[key], abs=six), key
+    for cls, iou in m["iou_ho"].items():
+        if iou is not None:
+            assert metric_value(rec, f"iou_ho.{cls}") == pytest.approx(iou, abs=six), cls
+    for key in ("psnr_train_db", "psnr_val_db", "ssim_train", "ssim_val"):
+        assert metric_value(rec, key) == pytest.approx(m[key], abs=four), key
+    # a run against itself: every difference and interval is 0
+    assert main(["compare", str(out), str(out), "--resamples", "200"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    (miou,) = [ln for ln in lines if ln.startswith("miou_ho ")]
+    assert miou.split()[3:] == ["+0.000", "[+0.000,", "+0.000]", str(m["n_keyframes_val"])]
+
+
 def test_resume_after_ctrl_c_matches_uninterrupted_run(sequence, full_run, tmp_path):
     out = tmp_path / "resumed"
     proc = map_cli(sequence, "--out", out, "--steps-per-keyframe", STEPS, "--quiet", wait=False)
@@ -180,14 +204,6 @@ def test_corrupt_image_mid_sequence(sequence, full_run, tmp_path):
     assert res.returncode == 2 and bad.name in res.stderr, res.stderr[-3000:]
     assert load_checkpoint(out / "checkpoint.pt")["keyframes_done"] == k   # what was done is kept
     assert (out / "map.ply").is_file() and (out / "trajectory_train.tum").is_file()
-
-
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory) -> Path:
-    """A short sequence at 64x40 for the tests that need a whole run but not its figures."""
-    out = tmp_path_factory.mktemp("tiny") / "apple"
-    generate("apple_dormancy", out, frames=40, val_frames=12, width=64, height=40, progress=False, jobs=1)
-    return out
 
 
 def test_a_field_style_recording_without_poses_scores_or_known_species_maps(tiny, tmp_path):

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Set up ArborSplat-TI on a fresh machine: the system library open3d needs, and .venv/ in the
-# repository root with the project, its test dependencies and the perception extra. Safe to run
+# repository root with the project, its test dependencies and the perception and cluster extras. Safe to run
 # again (it only adds what is missing).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -26,10 +26,10 @@ if ! .venv/bin/python -c "import torch" 2>/dev/null; then
     .venv/bin/pip install -q "torch==2.13.0"
 fi
 # perception: transformers for the SAM 3 / Depth Anything adapters, which tests/test_perception.py
-# runs with tiny random models.
-if ! .venv/bin/python -c "import arborsplat_ti, taichi, open3d, kiss_icp, pytest, transformers" 2>/dev/null \
+# runs with tiny random models; cluster: Ray, for the study test of tests/test_experiments.py.
+if ! .venv/bin/python -c "import arborsplat_ti, taichi, open3d, kiss_icp, pytest, transformers, ray" 2>/dev/null \
    || [ pyproject.toml -nt .venv/.arborsplat-installed ]; then
-    .venv/bin/pip install -q -e '.[test,perception]'
+    .venv/bin/pip install -q -e '.[test,perception,cluster]'
     touch .venv/.arborsplat-installed
 fi
 echo "setup: ready ($(.venv/bin/python -c 'import taichi, torch; print("taichi", taichi.__version__, "torch", torch.__version__)' 2>/dev/null | tail -1))"

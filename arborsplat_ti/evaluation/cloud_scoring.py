@@ -14,7 +14,7 @@ nearer than `near_m` are skipped and footprints are capped at `max_radius_px`.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Iterable, Mapping
 
 import numpy as np
@@ -40,15 +40,27 @@ class ReferenceView:
 
 
 @dataclass
+class ViewScore:
+    """One reference frame's share of a cloud's score (the per-frame records, frames.npz)."""
+
+    name: str
+    counts: np.ndarray         # (C, C + 1) confusion counts of its covered pixels
+    covered_pixels: int
+    total_pixels: int
+
+
+@dataclass
 class CloudScore:
     confusion: ConfusionMatrix
     covered_pixels: int        # pixels covered by a projected voxel (all reference frames)
     total_pixels: int          # all pixels of the reference frames
     views: int
+    per_view: list[ViewScore] = field(default_factory=list)   # in scoring order; they sum to the above
 
     def merged(self, other: "CloudScore") -> "CloudScore":
         return CloudScore(self.confusion.merged(other.confusion), self.covered_pixels + other.covered_pixels,
-                          self.total_pixels + other.total_pixels, self.views + other.views)
+                          self.total_pixels + other.total_pixels, self.views + other.views,
+                          self.per_view + other.per_view)
 
     @property
     def coverage(self) -> float:
@@ -124,6 +136,7 @@ def score_clouds(clouds: Mapping[str, tuple[np.ndarray, np.ndarray]], views: Ite
     radii = {name: float(radius_m[name] if isinstance(radius_m, Mapping) else radius_m) for name in clouds}
     cms = {name: ConfusionMatrix() for name in clouds}
     covered = {name: 0 for name in clouds}
+    per_view: dict[str, list[ViewScore]] = {name: [] for name in clouds}
     total = n_views = 0
     for view in views:
         labels_ref = np.asarray(view.labels)
@@ -133,11 +146,13 @@ def score_clouds(clouds: Mapping[str, tuple[np.ndarray, np.ndarray]], views: Ite
         for name, (xyz, labels) in clouds.items():
             pred = project_labels(xyz, labels, view, radii[name], near_m, max_radius_px)
             hit = pred != IGNORE
-            cms[name].update(labels_ref[hit], pred[hit])
+            view_cm = ConfusionMatrix().update(labels_ref[hit], pred[hit])
+            cms[name].counts += view_cm.counts
             covered[name] += int(hit.sum())
+            per_view[name].append(ViewScore(view.name, view_cm.counts, int(hit.sum()), labels_ref.size))
         total += labels_ref.size
         n_views += 1
-    return {name: CloudScore(cms[name], covered[name], total, n_views) for name in clouds}
+    return {name: CloudScore(cms[name], covered[name], total, n_views, per_view[name]) for name in clouds}
 
 
 def score_cloud(xyz: np.ndarray, labels: np.ndarray, views: Iterable[ReferenceView], radius_m: float = 0.05,

@@ -17,7 +17,9 @@ re-scored without mapping again:
 - LPIPS (AlexNet, `evaluation.perceptual`) beside PSNR/SSIM when its weights are on this machine;
   `lpips_status` says why it is missing otherwise.
 
-Also written: labels.json (the keyframes' labels, segmenter raw and after the height prior,
+Also written: frames.npz, what every evaluated frame contributed to the pooled figures above
+(`evaluation.frames`: per training view, held-out view and cloud reference frame its confusion
+matrix, PSNR and SSIM or covered pixels), labels.json (the keyframes' labels, segmenter raw and after the height prior,
 against ground truth per traversal, `evaluation.labels`) when the run labelled, and
 cloud_metrics.json (the cloud scores per traversal, with one pixel per voxel centre, "_point",
 and the fusion's own figures) when it fused. A run folder holds only what its stages made
@@ -44,6 +46,7 @@ from ..mapping.mapper import psnr_db
 from ..mapping.render import render_pose
 from ..imaging import photometric_target, resize_labels
 from .cloud_scoring import CloudScore, ReferenceView, score_clouds
+from .frames import FrameGroup, FrameRecords, frame_group
 from .labels import PROTOCOL as LABEL_PROTOCOL
 from .perceptual import load_lpips
 from .report import SampleView, write_report
@@ -98,11 +101,13 @@ def evaluate_run(run_dir, device: str = "cpu", sequence: Sequence | None = None)
     seq = sequence or open_sequence(info["sequence"])
     metrics: dict = {k: info.get(k) for k in RUN_KEYS}
     trajectories = _trajectory_metrics(run, seq, metrics)
-    _training_view_metrics(info.get("train_views"), metrics)
-    views = _map_metrics(run, seq, info["config"], device, metrics)
-    cloud = _cloud_metrics(run, seq, info, metrics)
+    groups: dict[str, FrameGroup] = {}
+    _training_view_metrics(info.get("train_views"), metrics, groups)
+    views = _map_metrics(run, seq, info["config"], device, metrics, groups)
+    cloud = _cloud_metrics(run, seq, info, metrics, groups)
     metrics["classes"] = list(CLASS_NAMES)
     metrics["protocol"] = __doc__.split("\n\n")[1].strip()
+    FrameRecords(info["sequence"], groups).save(run)
     atomic_write_text(run / "metrics.json", json.dumps(metrics, indent=1) + "\n")
     if info.get("labels"):
         atomic_write_text(run / "labels.json", json.dumps(
@@ -127,13 +132,17 @@ def _trajectory_metrics(run: Path, seq: Sequence, metrics: dict) -> dict[str, tu
     return trajectories
 
 
-def _training_view_metrics(tv: dict | None, metrics: dict) -> None:
-    """Training views, scored while mapping (run.json `train_views`)."""
+def _training_view_metrics(tv: dict | None, metrics: dict, groups: dict[str, FrameGroup]) -> None:
+    """Training views, scored while mapping (run.json `train_views`); their records go to groups["tv"]
+    (when the run kept each keyframe's confusion matrix, as every run since frames.npz does)."""
     cm_tv, tgt = ConfusionMatrix(), ConfusionMatrix()
     if tv is not None:
         cm_tv.counts = np.array(tv["confusion"], dtype=cm_tv.counts.dtype)
         tgt.counts = np.array(tv["target_confusion"], dtype=tgt.counts.dtype)
     records, extra = (tv["records"], tv["extra"]) if tv is not None else ([], [])
+    if records and all("confusion" in e for e in extra):
+        groups["tv"] = frame_group([f"train/{r['stamp_ns']}" for r in records], [e["confusion"] for e in extra],
+                                   psnr_db=[r["psnr_db"] for r in records], ssim=[e["ssim"] for e in extra])
     s = cm_tv.summary()
     metrics.update({
         "psnr_train_db": round(float(np.mean([r["psnr_db"] for r in records])), 4) if records else None,
@@ -145,12 +154,15 @@ def _training_view_metrics(tv: dict | None, metrics: dict) -> None:
     })
 
 
-def _map_metrics(run: Path, seq: Sequence, cfg: dict, device: str, metrics: dict) -> list[SampleView]:
+def _map_metrics(run: Path, seq: Sequence, cfg: dict, device: str, metrics: dict,
+                 groups: dict[str, FrameGroup]) -> list[SampleView]:
     """Held-out frames rendered from map.ply (the validation keyframes at their estimated poses,
-    never optimised) and the report's sample views; returns the sample views."""
+    never optimised; their records go to groups["ho"]) and the report's sample views; returns the
+    sample views."""
     mcfg = update(MapperConfig(), cfg["mapper"], "mapper.")   # the run's mapper config, as run
     lpips, metrics["lpips_status"] = load_lpips(device)
     cm_ho, psnr_val, ssim_val, lpips_val, views = ConfusionMatrix(), [], [], [], []
+    ho_frames, ho_confusions = [], []
     store = load_map(run / "map.ply", device=device, voxel_size_m=mcfg.voxel_size_m) \
         if (run / "map.ply").is_file() else None
     window = gaussian_window(mcfg.ssim_window, mcfg.ssim_sigma)
@@ -176,13 +188,19 @@ def _map_metrics(run: Path, seq: Sequence, cfg: dict, device: str, metrics: dict
                 psnr_val.append(psnr_db(color, target))
                 ssim_val.append(float(ssim(color, target, window)))
                 lpips_val.append(lpips(color, target) if lpips is not None else None)
+                frame_cm = ConfusionMatrix()
                 if gt_small is not None and sem.labels is not None:
-                    cm_ho.update(gt_small, sem.labels)
+                    frame_cm.update(gt_small, sem.labels)
+                    cm_ho.counts += frame_cm.counts
+                ho_frames.append(f"{name}/{int(stamp)}")
+                ho_confusions.append(frame_cm.counts)
             if k in picks:
                 views.append(SampleView(f"{name} {k} ({'held-out' if held_out else 'training'}; labels: GT)",
                                         (target.numpy() * 255).astype(np.uint8),
                                         (color.numpy() * 255).astype(np.uint8), gt_small, sem.labels))
             frame.release()
+    if ho_frames:
+        groups["ho"] = frame_group(ho_frames, ho_confusions, psnr_db=psnr_val, ssim=ssim_val)
     s = cm_ho.summary()
     metrics.update({
         "psnr_val_db": round(float(np.mean(psnr_val)), 4) if psnr_val else None,
@@ -206,9 +224,11 @@ def _reference_views(run: Path, trav) -> Iterator[ReferenceView]:
             yield ReferenceView(f"{trav.name}/{stamp}", cam.K, cam.width, cam.height, T_wr @ cam.T_robot_cam, labels)
 
 
-def _cloud_metrics(run: Path, seq: Sequence, info: dict, metrics: dict) -> SemanticCloudPoints | None:
+def _cloud_metrics(run: Path, seq: Sequence, info: dict, metrics: dict,
+                   groups: dict[str, FrameGroup]) -> SemanticCloudPoints | None:
     """The semantic clouds, naive and fused, at the keyframes of both traversals; the details go to
-    cloud_metrics.json. Returns the fused cloud (None when the run did not fuse)."""
+    cloud_metrics.json, each reference frame's share to groups["cloud_<name>"]. Returns the fused
+    cloud (None when the run did not fuse)."""
     paths = {"naive": run / "semantic_cloud_naive.ply", "fused": run / "semantic_cloud.ply"}
     if not all(p.is_file() for p in paths.values()):
         metrics["cloud_struct_miou_naive"] = metrics["cloud_struct_miou_fused"] = None
@@ -224,6 +244,10 @@ def _cloud_metrics(run: Path, seq: Sequence, info: dict, metrics: dict) -> Seman
     for scores in per_trav.values():
         for k, sc in scores.items():
             total[k] = sc if k not in total else total[k].merged(sc)
+    for k, sc in total.items():
+        groups[f"cloud_{k}"] = frame_group([v.name for v in sc.per_view], [v.counts for v in sc.per_view],
+                                           covered_pixels=[v.covered_pixels for v in sc.per_view],
+                                           total_pixels=[v.total_pixels for v in sc.per_view])
     for k in clouds:
         summ = total[k].confusion.summary()
         metrics[f"cloud_struct_miou_{k}"] = summ["miou_structural"]

@@ -67,24 +67,11 @@ class ConfusionMatrix:
 
     def iou(self) -> np.ndarray:
         """(C,) IoU per class; NaN for a class absent from both ground truth and prediction."""
-        tp = np.diag(self.counts[:, : self.num_classes]).astype(np.float64)
-        gt_total = self.counts.sum(axis=1)                       # TP + FN (incl. predicted ignore)
-        pred_total = self.counts[:, : self.num_classes].sum(axis=0)  # TP + FP
-        union = gt_total + pred_total - tp
-        with np.errstate(invalid="ignore", divide="ignore"):
-            return np.where(union > 0, tp / np.maximum(union, 1), np.nan)
-
-    def present(self) -> np.ndarray:
-        """(C,) bool: the class occurs in the ground truth or the prediction of evaluated pixels."""
-        return (self.counts.sum(axis=1) > 0) | (self.counts[:, : self.num_classes].sum(axis=0) > 0)
+        return iou_of_counts(self.counts)
 
     def miou(self, classes: Iterable[int] | None = None) -> float:
         """Mean IoU over `classes` (default all) that are present; NaN if none is."""
-        iou = self.iou()
-        sel = np.zeros(self.num_classes, bool)
-        sel[list(range(self.num_classes)) if classes is None else list(classes)] = True
-        sel &= self.present()
-        return float(iou[sel].mean()) if sel.any() else float("nan")
+        return float(miou_of_counts(self.counts, classes))
 
     def accuracy(self) -> float:
         """Pixel accuracy over evaluated pixels (predicted ignore counts as wrong)."""
@@ -102,6 +89,33 @@ class ConfusionMatrix:
             "accuracy": _json_float(self.accuracy()),
             "pixels": self.total,
         }
+
+
+def iou_of_counts(counts: np.ndarray) -> np.ndarray:
+    """(..., C) IoU per class of confusion counts (..., C, C + 1) laid out as `ConfusionMatrix.counts`
+    (any leading batch axes, e.g. one pooled matrix per bootstrap resample); NaN for a class absent
+    from both ground truth and prediction (its union is 0 exactly then)."""
+    counts = np.asarray(counts)
+    c = counts.shape[-2]
+    tp = np.diagonal(counts[..., :c], axis1=-2, axis2=-1).astype(np.float64)
+    gt_total = counts.sum(axis=-1)                       # TP + FN (incl. predicted ignore)
+    pred_total = counts[..., :c].sum(axis=-2)            # TP + FP
+    union = gt_total + pred_total - tp
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(union > 0, tp / np.maximum(union, 1), np.nan)
+
+
+def miou_of_counts(counts: np.ndarray, classes: Iterable[int] | None = None) -> np.ndarray:
+    """(...) mean IoU over `classes` (default all) present in each matrix of `counts` (..., C, C + 1);
+    NaN where none is."""
+    iou = iou_of_counts(counts)
+    if classes is not None:
+        iou = iou[..., sorted(set(classes))]
+    present = ~np.isnan(iou)
+    n = present.sum(axis=-1)
+    total = np.where(present, iou, 0.0).sum(axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(n > 0, total / np.maximum(n, 1), np.nan)
 
 
 def structural_miou(cm: ConfusionMatrix) -> float:

@@ -32,14 +32,17 @@ class TrainingViewScore:
     target_confusion: ConfusionMatrix = field(default_factory=ConfusionMatrix)  # supervision vs GT
     agreement: ConfusionMatrix = field(default_factory=ConfusionMatrix)  # map vs its supervision
     records: list[dict] = field(default_factory=list)   # per keyframe: the mapper's result
-    extra: list[dict] = field(default_factory=list)     # per keyframe: SSIM, LPIPS, main-process seconds
+    extra: list[dict] = field(default_factory=list)     # per keyframe: SSIM, LPIPS, main-process seconds,
+                                                        # its confusion counts (C, C + 1; zeros without GT)
 
     @torch.no_grad()
     def add(self, result: KeyframeResult, view: KeyframeView, main_s: float) -> float:
         """Score one mapped keyframe; returns its SSIM."""
         gt, target_labels = view.gt_labels, view.labels_np
+        frame_confusion = ConfusionMatrix()           # this keyframe's share of `confusion` (frames.npz)
         if gt is not None and result.labels is not None:
-            self.confusion.update(gt, result.labels)
+            frame_confusion.update(gt, result.labels)
+            self.confusion.counts += frame_confusion.counts
         if gt is not None and target_labels is not None:
             self.target_confusion.update(gt, target_labels)
         if target_labels is not None and result.labels is not None:
@@ -57,7 +60,7 @@ class TrainingViewScore:
         s = float(ssim(result.render, view.image, self.window))
         lp = self.lpips(result.render, view.image) if self.lpips is not None else None
         self.extra.append({"ssim": round(s, 6), "lpips": None if lp is None else round(lp, 6),
-                           "main_s": round(main_s, 4)})
+                           "main_s": round(main_s, 4), "confusion": frame_confusion.counts.tolist()})
         return s
 
     @property
