@@ -241,6 +241,7 @@ def _bench(a) -> None:
 
 def _experiments_arguments(p: argparse.ArgumentParser) -> None:
     from .experiments import ABLATIONS
+    from .sim.presets import PRESETS
 
     p.add_argument("study", choices=["ablations", "presets"])
     p.add_argument("--out", type=Path, required=True)
@@ -248,7 +249,9 @@ def _experiments_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, default=None, help="run config (default configs/cpu.yaml)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--steps-per-keyframe", type=int, default=None)
-    p.add_argument("--variants", nargs="+", default=list(ABLATIONS))
+    p.add_argument("--variants", nargs="+", default=list(ABLATIONS), help="ablations: the variants (rows)")
+    p.add_argument("--presets", nargs="+", choices=sorted(PRESETS), default=list(PRESETS),
+                   help="presets: the sequences (rows)")
     p.add_argument("--frames", type=int, default=150)
     p.add_argument("--val-frames", type=int, default=75)
     p.add_argument("--width", type=int, default=480)
@@ -279,7 +282,7 @@ def _experiments(a) -> None:
     runner = StudyRunner(a.ray, a.cpus_per_run, a.gpus_per_run, a.arch)
     result = run_experiments(a.out, a.study, cfg, opts, repeats=a.repeats, data_root=a.data_root, frames=a.frames,
                              val_frames=a.val_frames, width=a.width, height=a.height, variants=tuple(a.variants),
-                             runner=runner)
+                             presets=tuple(a.presets), runner=runner)
     print(result.table)
     print(result.summary.text(), file=sys.stderr)
     if result.summary.failed:

@@ -22,6 +22,7 @@ has no interval where a run lacks per-frame records (frames.npz) or the runs' fr
 """
 from __future__ import annotations
 
+import json
 import statistics
 from dataclasses import dataclass
 from pathlib import Path
@@ -164,8 +165,6 @@ def plan_study(out: Path, study: str, repeats: int, data_root: Path, frames: int
 
 def _results(planned: list[PlannedRun]) -> dict[str, list[RunResult]]:
     """The finished runs by table row (in plan order); a run without records keeps its metrics."""
-    import json
-
     by_row: dict[str, list[RunResult]] = {r.row: [] for r in planned}
     for r in planned:
         if r.finished:

@@ -11,7 +11,10 @@ Ray tasks on a local or an existing cluster, with one progress display and a fin
   started here; `HOST:6379`; `ray://HOST:10001`). Sequences are generated before any task starts
   and read by path, so on several machines the data root and the output folder must be on a shared
   filesystem at the same path. The workers get the deterministic mode's one Taichi thread
-  (`TI_CPU_MAX_NUM_THREADS`, `OMP_WAIT_POLICY`) through the task's runtime environment.
+  (`TI_CPU_MAX_NUM_THREADS`, `OMP_WAIT_POLICY`; and `PYTHONPATH`) through the task's runtime
+  environment. A local cluster runs its workers at normal priority (Ray's default is niceness
+  15); start the nodes of an existing cluster with `RAY_worker_niceness=0 ray start ...` for the
+  same.
 - Progress (`StudyProgress`): runs done, running, failed and an estimate of the time left (the
   mean duration of the runs finished so far times the runs left, over the runs that fit at once),
   one line per event; then a summary (done, skipped, failed with their errors, wall time).
@@ -212,13 +215,16 @@ def _run_on_ray(todo: list[PlannedRun], cfg: RunConfig, opts: RunOptions, runner
                 summary: StudySummary, log: Callable[[str], None] | None) -> None:
     ray = require_ray()
     env = {k: os.environ[k] for k in WORKER_ENV if k in os.environ}
-    if runner.ray_address == "local":
-        # a cluster of this machine; the object store holds only the tasks' small arguments
-        ray.init(address="local", include_dashboard=False, object_store_memory=100 * 2**20,
-                 runtime_env={"env_vars": env}, logging_level="WARNING", log_to_driver=False)
-    else:
+    # a cluster of this machine: the object store holds only the tasks' small arguments, and the
+    # workers run at the priority of this process (Ray's default niceness 15 lets every other job on
+    # a shared machine go first)
+    local = {"include_dashboard": False, "object_store_memory": 100 * 2**20,
+             "_system_config": {"worker_niceness": 0}} if runner.ray_address == "local" else {}
+    try:
         ray.init(address=runner.ray_address, runtime_env={"env_vars": env}, logging_level="WARNING",
-                 log_to_driver=False)
+                 log_to_driver=False, **local)
+    except (ConnectionError, RuntimeError, ValueError) as exc:
+        raise ValueError(f"--ray {runner.ray_address}: no Ray cluster there ({_one_line(exc)})") from None
     try:
         resources = ray.cluster_resources()
         gpus = runner.gpus_per_run if runner.gpus_per_run is not None else (1.0 if resources.get("GPU", 0) else 0.0)

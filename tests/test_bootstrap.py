@@ -118,3 +118,19 @@ def _pooled(confusion) -> ConfusionMatrix:
     cm = ConfusionMatrix()
     cm.counts = confusion.sum(axis=0)
     return cm
+
+
+def test_compare_cli_errors_are_one_line(tmp_path, capsys):
+    from arborsplat_ti.cli import main
+
+    zero = [np.zeros((C, C + 1), np.int64)] * 2
+    _records([1.0, 2.0], zero).save(tmp_path / "a")
+    _records([1.0, 2.0], zero, sequence="other").save(tmp_path / "b")
+    assert main(["compare", str(tmp_path / "a"), str(tmp_path / "b")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "do not pair: sequences seq and other differ" in err and "\n" not in err
+    assert main(["compare", str(tmp_path / "a"), str(tmp_path / "missing")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "missing/frames.npz: no per-frame records" in err and "\n" not in err
+    assert main(["compare", str(tmp_path / "a"), str(tmp_path / "a"), "--metric", "psnr_train_db"]) == 0
+    assert "psnr_train_db" in capsys.readouterr().out

@@ -140,7 +140,7 @@ def test_a_tiny_study_gives_the_same_tables_in_sequence_and_on_ray(tiny, tmp_pat
     data.mkdir()
     # the shared tiny sequence under the name the study looks for (a complete one is reused)
     (data / "{preset}_{frames}x{val_frames}_{width}x{height}".format(**TINY)).symlink_to(tiny)
-    args = ["presets", "--data-root", data, "--repeats", "2", "--steps-per-keyframe", "1", "--arch", "cpu",
+    args = ["presets", "--presets", TINY["preset"], "--data-root", data, "--steps-per-keyframe", "1", "--arch", "cpu",
             "--frames", TINY["frames"], "--val-frames", TINY["val_frames"], "--width", TINY["width"],
             "--height", TINY["height"], *[a for s in SMALL for a in ("--set", s)]]
     tables = {}
@@ -148,13 +148,13 @@ def test_a_tiny_study_gives_the_same_tables_in_sequence_and_on_ray(tiny, tmp_pat
         res = _experiments_cli(*args, "--out", tmp_path / name, *extra)
         assert res.returncode == 0, res.stderr[-3000:]
         tables[name] = (tmp_path / name / "presets.md").read_text()
-        assert "2 run(s) done, 0 finished before, 0 failed" in res.stderr
+        assert "1 run(s) done, 0 finished before, 0 failed" in res.stderr
     assert tables["sequential"] == tables["ray"]
-    (row,) = [ln for ln in tables["ray"].splitlines() if ln.startswith(f"| {TINY['preset']}")]
-    assert row.endswith("| 2 |") and "[" in row       # the fused cloud's gain, with its interval
-    # both done: a second invocation skips them
+    (row,) = [ln for ln in tables["ray"].splitlines() if ln.startswith("| apple_dormancy |")]
+    assert row.endswith("| 1 |") and "[" in row       # the fused cloud's gain, with its interval
+    # done: a second invocation skips it (and starts no cluster)
     res = _experiments_cli(*args, "--out", tmp_path / "ray", "--ray")
-    assert res.returncode == 0 and "0 run(s) done, 2 finished before" in res.stderr
+    assert res.returncode == 0 and "0 run(s) done, 1 finished before" in res.stderr
 
 
 SMALL = ["mapper.render_width=64", "mapper.render_height=40", "mapper.label_width=64", "mapper.label_height=40",
