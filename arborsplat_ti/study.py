@@ -122,10 +122,12 @@ class StudyProgress:
         self.running = 0
         self.bar = self.task = None
         self.log = log
-        if log is None:
+        if log is None:             # the bar and the event lines on stderr: stdout is for the table
+            from rich.console import Console
+
             from .progress import progress_bar
 
-            self.bar = progress_bar(transient=False)
+            self.bar = progress_bar(transient=False, console=Console(stderr=True, soft_wrap=True))
             self.task = self.bar.add_task("study runs", total=to_run, info="")
             self.log = self.bar.console.print
 
