@@ -317,11 +317,11 @@ def _compare(a) -> None:
     names = a.metric or [m for m in COMPARED if all(frame_metric(m).group in r.groups for r in runs)]
     if not names:
         raise ValueError(f"{a.run_a} and {a.run_b} have no per-frame records in common")
+    intervals = [compare([runs[0]], [runs[1]], name, resamples=a.resamples, seed=a.seed) for name in names]
     print(f"A = {a.run_a}\nB = {a.run_b}\n{a.resamples} paired resamples of the frames (seed {a.seed}), "
           "95 % percentile interval of B - A")
     print(f"{'metric':<26} {'A':>8} {'B':>8} {'B - A':>8}  {'95 % interval':<20} frames")
-    for name in names:
-        iv = compare([runs[0]], [runs[1]], name, resamples=a.resamples, seed=a.seed)
+    for name, iv in zip(names, intervals):
         note = f"  (undefined in {iv.undefined} resamples)" if iv.undefined else ""
         print(f"{name:<26} {format_metric(metric_value(runs[0], name)):>8} "
               f"{format_metric(metric_value(runs[1], name)):>8} {format_metric(iv.difference, signed=True):>8}  "
