@@ -5,6 +5,7 @@
     arborsplat label SEQUENCE_DIR --out DIR         + labels of the keyframes, scored
     arborsplat fuse SEQUENCE_DIR --out DIR          + the semantic point cloud, scored
     arborsplat evaluate RUN_DIR                     score a finished run folder again
+    arborsplat inventory RUN_DIR                    trees, fruit and posts of a run (CSV), scored
     arborsplat render MAP.ply --sequence SEQ ...    render a pose from a saved map
     arborsplat bench NAME ...                       benchmarks (JSON)
     arborsplat experiments ablations|presets ...    the paper's tables
@@ -182,6 +183,37 @@ def _evaluate(a) -> None:
 
     metrics = evaluate_run(a.run_dir, device=str(select_backend(a.arch).device))
     print(json.dumps({k: metrics.get(k) for k in HEADLINE}, indent=1))
+
+
+def _inventory(a) -> None:
+    import numpy as np
+
+    from .config import RunConfig
+    from .configtree import parse_overrides, update
+    from .data.formats import DatasetError
+    from .evaluation.inventory import METRIC_KEYS
+    from .evaluation.run_metrics import inventory_metrics
+    from .evaluation.trajectory import read_tum
+    from .inventory import INVENTORY_DIR, run_inventory
+
+    info_path = a.run_dir / "run.json"
+    try:
+        info = json.loads(info_path.read_text()) if info_path.is_file() else {}
+    except json.JSONDecodeError as exc:
+        raise DatasetError(info_path, f"not JSON ({exc})") from None
+    run_cfg = info.get("config", {})   # the run's own settings, then --set inventory.KEY=VALUE
+    cfg = update(update(RunConfig(), {k: run_cfg[k] for k in ("inventory", "fusion") if k in run_cfg}),
+                 parse_overrides(list(a.set)))
+    viewpoints = [read_tum(p)[1][:, :2, 3] for p in sorted(a.run_dir.glob("trajectory_*.tum"))]
+    tables = run_inventory(a.run_dir, cfg.inventory, cfg.fusion.voxel_size_m,
+                           np.concatenate(viewpoints) if viewpoints else None)
+    print(f"{a.run_dir / INVENTORY_DIR}: {len(tables['trees']['tree_id'])} trees, {len(tables['posts']['post_id'])} "
+          f"posts, {len(tables['fruit']['x'])} fruit")
+    if "sequence" in info:
+        from .data.reader import open_sequence
+
+        scores = inventory_metrics(a.run_dir, open_sequence(info["sequence"]))[0]
+        print(json.dumps({k: scores.get(k) for k in METRIC_KEYS}, indent=1))
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -435,6 +467,11 @@ def parser() -> argparse.ArgumentParser:
     p = sub.add_parser("evaluate", help="score a finished run folder again (metrics.json, report.md)")
     p.add_argument("run_dir", type=Path)
     p.add_argument("--arch", choices=["auto", "cpu", "cuda"], default="auto")
+    p = sub.add_parser("inventory", help="the per-tree inventory of a run folder: RUN_DIR/inventory/"
+                                         "{trees,fruit,posts}.csv from its semantic cloud and map, scored")
+    p.add_argument("run_dir", type=Path, help="run folder holding semantic_cloud.ply (and map.ply)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override, e.g. inventory.crown_reach_m=1.0")
     _render_arguments(sub.add_parser("render", help="render a pose from a saved map to PNG"))
     p = sub.add_parser("bench", help="a benchmark (JSON report): arborsplat bench NAME --help")
     p.add_argument("name")
@@ -460,7 +497,7 @@ def main(argv: list[str] | None = None) -> int:
         if a.command in STUDIES:
             _print_run(a.command, a, _run(a))
         else:
-            {"evaluate": _evaluate, "render": _render, "bench": _bench, "experiments": _experiments,
+            {"evaluate": _evaluate, "inventory": _inventory, "render": _render, "bench": _bench, "experiments": _experiments,
              "make-orchard": _make_orchard, "import-bag": _import_bag, "precompute": _precompute}[a.command](a)
     except KeyboardInterrupt:
         print(f"interrupted: what was done is in {out}; continue with the same command and --resume",

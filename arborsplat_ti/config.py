@@ -4,9 +4,9 @@
 
 Sections: `odometry` (OdometryConfig), `height_prior` (field overrides of the species' bands,
 `for_species`; the bands themselves live in configs/apple.yaml and configs/pear.yaml), `mapper`
-(MapperConfig), `fusion` (FusionConfig), and the run's own keys below. A config file may name
-others to start from with `include: [other.yaml, ...]` (paths relative to the file), applied in
-order before its own keys.
+(MapperConfig), `fusion` (FusionConfig), `inventory` (InventoryConfig), and the run's own keys
+below. A config file may name others to start from with `include: [other.yaml, ...]` (paths
+relative to the file), applied in order before its own keys.
 """
 from __future__ import annotations
 
@@ -19,6 +19,7 @@ from .classes import CLASS_NAMES, PROMPTED_CLASSES, PROMPTS
 from .configtree import ConfigError, load_yaml, parse_overrides, to_dict, update
 from .data.reader import Sequence
 from .fusion.config import FusionConfig
+from .inventory.config import InventoryConfig
 from .mapping.config import MapperConfig
 from .odometry import OdometryConfig
 from .segmentation.height_prior import SPECIES_BANDS, HeightPriorConfig, for_species
@@ -58,6 +59,7 @@ class RunConfig:
     height_prior: dict = field(default_factory=dict)
     mapper: MapperConfig = field(default_factory=MapperConfig)
     fusion: FusionConfig = field(default_factory=FusionConfig)
+    inventory: InventoryConfig = field(default_factory=InventoryConfig)
 
     def species_of(self, sequence: Sequence) -> str:
         """The species whose height bands label the sequence: the config's, else sequence.yaml's.

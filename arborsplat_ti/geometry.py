@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial import ConvexHull, QhullError
 from scipy.spatial.transform import Rotation, Slerp
 
 
@@ -65,3 +66,13 @@ def interpolate_poses(stamps_ns: np.ndarray, poses: np.ndarray, query_ns) -> np.
 def rotation_angle(R: np.ndarray) -> float:
     """Angle [rad] of a (3,3) rotation."""
     return float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+
+
+def hull_volume(points: np.ndarray) -> float:
+    """Convex-hull volume [m^3] of (N, 3) points (Qhull); 0 for fewer than 4 or flat sets."""
+    if len(points) < 4:
+        return 0.0
+    try:
+        return float(ConvexHull(points).volume)
+    except QhullError:
+        return 0.0

@@ -7,7 +7,9 @@
   main direction, inside the frame), drawn as a rectangle on the top-down view;
 - `views.png`: a grid of sample views: image, render of the final map, the reference labels the
   semantics are scored against, rendered semantics of the final map;
-- `iou.png`: per-class IoU bars, training views and held-out frames.
+- `iou.png`: per-class IoU bars, training views and held-out frames;
+- `inventory.png`: the inventory top-down over the semantic cloud, trees and posts numbered as in
+  inventory/trees.csv and posts.csv, fruit as dots, in the trajectories' frame.
 Pictures are written next to the report and linked from it; every file is written atomically.
 """
 from __future__ import annotations
@@ -173,6 +175,37 @@ def plot_row(path: Path, xyz: np.ndarray, labels: np.ndarray, direction: np.ndar
     _save_figure(fig, path)
 
 
+def plot_inventory(path: Path, tables: dict, frame: tuple[float, float, float, float] | None,
+                   cloud_xyz: np.ndarray | None = None, cloud_labels: np.ndarray | None = None) -> None:
+    """Top-down inventory (tables of data.inventory_files) over the faded cloud: trees as green
+    discs of their trunk foot labelled with their id, posts as blue squares labelled P<id>,
+    hanging fruit as orange dots; `frame`: the axes' limits (None: matplotlib's)."""
+    trees, posts, fruit = tables["trees"], tables["posts"], tables["fruit"]
+    fig, ax = plt.subplots(figsize=(9, 7))
+    if cloud_xyz is not None and len(cloud_xyz):
+        xyz, lab = highest_per_cell(cloud_xyz, cloud_labels)
+        ax.scatter(xyz[:, 0], xyz[:, 1], s=2.0, c=CLASS_COLORS[np.minimum(lab, 5)] / 255.0, linewidths=0, alpha=0.25)
+    hanging = fruit["fallen"] == 0
+    ax.scatter(fruit["x"][hanging], fruit["y"][hanging], s=4, c="tab:orange", linewidths=0,
+               label=f"fruit ({int(hanging.sum())} hanging)")
+    ax.scatter(trees["trunk_x"], trees["trunk_y"], s=60, facecolors="none", edgecolors="darkgreen", lw=1.4,
+               label=f"trees ({len(trees['tree_id'])})")
+    ax.scatter(posts["x"], posts["y"], s=50, marker="s", c="royalblue", label=f"posts ({len(posts['post_id'])})")
+    for i, x, y in zip(trees["tree_id"], trees["trunk_x"], trees["trunk_y"]):
+        ax.annotate(str(i), (x, y), xytext=(4, 4), textcoords="offset points", fontsize=7, color="darkgreen")
+    for i, x, y in zip(posts["post_id"], posts["x"], posts["y"]):
+        ax.annotate(f"P{i}", (x, y), xytext=(4, -9), textcoords="offset points", fontsize=7, color="royalblue")
+    ax.set_aspect("equal")
+    if frame is not None:
+        ax.set_xlim(frame[0], frame[1])
+        ax.set_ylim(frame[2], frame[3])
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.legend(loc="upper left", fontsize=8)
+    ax.set_title("Inventory (top-down): tree ids as in inventory/trees.csv, posts P<id> as in posts.csv", fontsize=10)
+    _save_figure(fig, path)
+
+
 def plot_views(path: Path, views: list[SampleView]) -> None:
     cols = ("image", "render (final map)", "reference labels", "rendered semantics (final map)")
     fig, axes = plt.subplots(len(views), 4, figsize=(13, 2.3 * len(views)), squeeze=False)
@@ -228,7 +261,11 @@ def metrics_tables(m: dict) -> str:
     out += ["", "| semantic point cloud | structural mIoU |", "|---|---|",
             f"| naive first-view transfer | {format_metric(m.get('cloud_struct_miou_naive'))} |",
             f"| fused (gates + voting) | {format_metric(m.get('cloud_struct_miou_fused'))} |",
-            "", "| run | value |", "|---|---|"]
+            "", "| inventory (against ground truth, objects the cameras saw) | value |", "|---|---|"]
+    out += [f"| {key} | {format_metric(m.get(key))} |" for key in (
+        "tree_precision", "tree_recall", "trunk_rmse_m", "tree_height_mae_m", "post_precision", "post_recall",
+        "fruit_count_mae", "fruit_f1")]
+    out += ["", "| run | value |", "|---|---|"]
     for key in ("n_keyframes_train", "n_keyframes_val", "n_gaussians", "max_active_gaussians",
                 "steps_per_keyframe_median", "wall_s"):
         out.append(f"| {key} | {format_metric(m.get(key))} |")
@@ -237,7 +274,7 @@ def metrics_tables(m: dict) -> str:
 
 def write_report(run_dir: Path, metrics: dict, trajectories: dict[str, tuple[np.ndarray, np.ndarray]],
                  cloud_xyz: np.ndarray | None, cloud_labels: np.ndarray | None,
-                 views: list[SampleView], title: str = "ArborSplat-TI run") -> Path:
+                 views: list[SampleView], inventory: dict | None = None, title: str = "ArborSplat-TI run") -> Path:
     run_dir = Path(run_dir)
     frame = route_frame(trajectories)
     row = None
@@ -250,6 +287,8 @@ def write_report(run_dir: Path, metrics: dict, trajectories: dict[str, tuple[np.
         plot_row(run_dir / "row.png", cloud_xyz, cloud_labels, *row, frame)
     if views:
         plot_views(run_dir / "views.png", views)
+    if inventory is not None:
+        plot_inventory(run_dir / "inventory.png", inventory, frame, cloud_xyz, cloud_labels)
     plot_iou(run_dir / "iou.png", {"training views": metrics.get("iou_tv") or {},
                                    "held-out frames": metrics.get("iou_ho") or {}})
     text = [f"# {title}", "",
@@ -263,6 +302,10 @@ def write_report(run_dir: Path, metrics: dict, trajectories: dict[str, tuple[np.
             "## Trajectories", "", "![trajectories](trajectories.png)", ""]
     if row is not None:
         text += ["## One row, from the side", "", "![row](row.png)", ""]
+    if inventory is not None:
+        text += ["## Inventory", "", f"{len(inventory['trees']['tree_id'])} trees, {len(inventory['posts']['post_id'])} "
+                 f"posts, {int((inventory['fruit']['fallen'] == 0).sum())} hanging fruit (inventory/trees.csv, "
+                 "posts.csv, fruit.csv).", "", "![inventory](inventory.png)", ""]
     if views:
         text += ["## Sample views", "", "![views](views.png)", ""]
     text += ["## Per-class IoU", "", "![iou](iou.png)", ""]

@@ -16,6 +16,8 @@ re-scored without mapping again:
   ground-truth labels (`evaluation.cloud_scoring`), structural mIoU.
 - LPIPS (AlexNet, `evaluation.perceptual`) beside PSNR/SSIM when its weights are on this machine;
   `lpips_status` says why it is missing otherwise.
+- the inventory (RUN/inventory/*.csv) against the sequence's ground_truth/*.csv over the trees,
+  posts and fruit the keyframes saw (`evaluation.inventory`); null without either.
 
 Also written: labels.json (the keyframes' labels, segmenter raw and after the height prior,
 against ground truth per traversal, `evaluation.labels`) when the run labelled, and
@@ -34,6 +36,7 @@ import torch
 
 from ..classes import CLASS_NAMES
 from ..data.formats import atomic_write_text
+from ..data.inventory_files import GROUND_TRUTH_DIR, Table, read_inventory
 from ..data.reader import Sequence, open_sequence
 from ..configtree import update
 from ..fusion.records import SemanticCloudPoints
@@ -43,7 +46,10 @@ from ..mapping.map_io import load_map
 from ..mapping.mapper import psnr_db
 from ..mapping.render import render_pose
 from ..imaging import photometric_target, resize_labels
+from ..inventory import read_run_inventory
 from .cloud_scoring import CloudScore, ReferenceView, score_clouds
+from .inventory import METRIC_KEYS as INVENTORY_KEYS
+from .inventory import score_inventory, seen_objects
 from .labels import PROTOCOL as LABEL_PROTOCOL
 from .perceptual import load_lpips
 from .report import SampleView, write_report
@@ -57,7 +63,7 @@ RUN_KEYS = ("sequence", "species", "variant", "poses", "schedule", "speed", "n_k
 # The keys every metrics.json holds (issue 7, item 4); more follow them.
 HEADLINE = ("ate_train_m", "ate_val_m", "psnr_train_db", "psnr_val_db", "ssim_train", "ssim_val", "miou_tv",
             "miou_ho", "struct_miou_tv", "struct_miou_ho", "tree_miou_tv", "tree_miou_ho", "iou_tv", "iou_ho",
-            "cloud_struct_miou_naive", "cloud_struct_miou_fused", "n_keyframes_train", "n_keyframes_val",
+            "cloud_struct_miou_naive", "cloud_struct_miou_fused", *INVENTORY_KEYS, "n_keyframes_train", "n_keyframes_val",
             "n_gaussians", "max_active_gaussians", "steps_per_keyframe_median", "wall_s")
 
 
@@ -101,6 +107,8 @@ def evaluate_run(run_dir, device: str = "cpu", sequence: Sequence | None = None)
     _training_view_metrics(info.get("train_views"), metrics)
     views = _map_metrics(run, seq, info["config"], device, metrics)
     cloud = _cloud_metrics(run, seq, info, metrics)
+    inventory_scores, inventory = inventory_metrics(run, seq)
+    metrics.update(inventory_scores)
     metrics["classes"] = list(CLASS_NAMES)
     metrics["protocol"] = __doc__.split("\n\n")[1].strip()
     atomic_write_text(run / "metrics.json", json.dumps(metrics, indent=1) + "\n")
@@ -109,8 +117,34 @@ def evaluate_run(run_dir, device: str = "cpu", sequence: Sequence | None = None)
             {"sequence": info["sequence"], "species": info["species"], "protocol": LABEL_PROTOCOL,
              "traversals": info["labels"]}, indent=1) + "\n")
     write_report(run, metrics, {k: v for k, v in trajectories.items() if len(v[0])},
-                 None if cloud is None else cloud.xyz, None if cloud is None else cloud.labels, views)
+                 None if cloud is None else cloud.xyz, None if cloud is None else cloud.labels, views, inventory)
     return metrics
+
+
+def _ground_truth_views(run: Path, seq: Sequence) -> Iterator[tuple]:
+    """(K, width, height, T_world_cam, depth_gt) of every keyframe with ground-truth depth, at its
+    ground-truth pose (what the cameras saw, whatever the estimate)."""
+    for name, trav in seq.traversals.items():
+        by_stamp = {f.stamp_ns: f for f in trav.inline_frames}
+        stamps, poses = _poses(run / f"gt_{name}.tum")
+        for stamp, T_wr in zip(stamps, poses):
+            frame = by_stamp.get(int(stamp))
+            depth = None if frame is None else frame.depth_gt_m
+            if depth is not None:
+                cam = frame.camera
+                yield cam.K, cam.width, cam.height, T_wr @ cam.T_robot_cam, depth
+                frame.release()
+
+
+def inventory_metrics(run: Path, seq: Sequence) -> tuple[dict, dict[str, Table] | None]:
+    """The inventory's scores (INVENTORY_KEYS and `inventory_counts`; null without the run's
+    inventory or the sequence's ground_truth/) and the run's inventory tables (None without)."""
+    pred = read_run_inventory(run)
+    truth_dir = Path(seq.root) / GROUND_TRUTH_DIR
+    if pred is None or not truth_dir.is_dir():
+        return {k: None for k in (*INVENTORY_KEYS, "inventory_counts")}, pred
+    truth = read_inventory(truth_dir)
+    return score_inventory(pred, truth, seen_objects(truth, list(_ground_truth_views(run, seq)))), pred
 
 
 def _trajectory_metrics(run: Path, seq: Sequence, metrics: dict) -> dict[str, tuple[np.ndarray, np.ndarray]]:

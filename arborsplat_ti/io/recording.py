@@ -2,7 +2,7 @@
 
 Both sinks receive the same stream through one `Recorder` interface, so the pipeline logs each
 event once: LiDAR scans, keyframes (pose, camera, image, render, labels), the trajectory, Gaussian
-centres, the semantic cloud, and scalar metrics over time. Times are sensor stamps (ns).
+centres, the semantic cloud, the inventory (rerun only), and scalar metrics over time. Times are sensor stamps (ns).
 World is z-up; camera poses are `T_world_cam` with OpenCV axes.
 """
 from __future__ import annotations
@@ -41,6 +41,10 @@ class Recorder:
     def log_cloud(self, stamp_ns: int, xyz: np.ndarray, labels: np.ndarray) -> None:
         """The semantic point cloud: (M, 3) points, (M,) class ids."""
 
+    def log_inventory(self, stamp_ns: int, tables: dict[str, dict[str, np.ndarray]]) -> None:
+        """The inventory (`data.inventory_files` tables "trees", "posts", "fruit"): trees and posts
+        as vertical segments from the foot to the top, numbered; fruit as points."""
+
     def log_scalars(self, stamp_ns: int, values: dict[str, float]) -> None:
         """Scalar metrics at a time."""
 
@@ -77,6 +81,10 @@ class MultiRecorder(Recorder):
     def log_cloud(self, *args, **kwargs):
         for s in self.sinks:
             s.log_cloud(*args, **kwargs)
+
+    def log_inventory(self, *args, **kwargs):
+        for s in self.sinks:
+            s.log_inventory(*args, **kwargs)
 
     def log_scalars(self, *args, **kwargs):
         for s in self.sinks:
@@ -150,6 +158,20 @@ class RerunRecorder(Recorder):
     def log_cloud(self, stamp_ns, xyz, labels):
         self._time(stamp_ns)
         self.rec.log("world/semantic_cloud", self.rr.Points3D(xyz, class_ids=labels.astype(np.uint16), radii=0.05))
+
+    def log_inventory(self, stamp_ns, tables):
+        self._time(stamp_ns)
+        t, p, f = tables["trees"], tables["posts"], tables["fruit"]
+        for name, feet, tops, labels, rgb in (
+                ("trees", np.column_stack([t["trunk_x"], t["trunk_y"], t["trunk_z"]]),
+                 np.nan_to_num(t["tree_height_m"]), [f"tree {i}" for i in t["tree_id"]], (40, 160, 40)),
+                ("posts", np.column_stack([p["x"], p["y"], p["z"]]), p["height_m"],
+                 [f"post {i}" for i in p["post_id"]], (90, 90, 200))):
+            strips = [np.stack([a, a + np.array([0.0, 0.0, h])]) for a, h in zip(feet, tops)]
+            self.rec.log(f"world/inventory/{name}", self.rr.LineStrips3D(strips, radii=0.04, colors=rgb,
+                                                                         labels=labels, show_labels=True))
+        self.rec.log("world/inventory/fruit", self.rr.Points3D(np.column_stack([f["x"], f["y"], f["z"]]),
+                                                               radii=0.5 * f["diameter_m"], colors=(230, 120, 20)))
 
     def log_scalars(self, stamp_ns, values):
         self._time(stamp_ns)

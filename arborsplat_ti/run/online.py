@@ -55,6 +55,7 @@ from ..evaluation.run_metrics import evaluate_run
 from ..evaluation.training_views import TrainingViewScore
 from ..fusion.helper import FusionHelper, FusionResult
 from ..fusion.records import FusionInput
+from ..inventory import run_inventory
 from ..io.recording import make_recorder
 from ..mapping.config import apply_variant
 from ..mapping.map_io import save_map
@@ -355,6 +356,10 @@ class OnlineRun:
             fusion.naive.to_ply(self.out / "semantic_cloud_naive.ply")
             fusion.fused.to_las(self.out / "semantic_cloud.laz")   # the published cloud, for GIS tools
             j.recorder.log_cloud(j.tracks["train"].stamps_ns[-1], fusion.fused.xyz, fusion.fused.labels)
+            if self.cfg.inventory.enabled:   # trees, posts, fruit of the published cloud (and map.ply)
+                viewpoints = np.concatenate([np.array(t.poses)[:, :2, 3] for t in j.tracks.values() if t.poses])
+                j.recorder.log_inventory(j.tracks["train"].stamps_ns[-1], run_inventory(
+                    self.out, self.cfg.inventory, self.cfg.fusion.voxel_size_m, viewpoints))
         atomic_write_text(self.out / "run.json", json.dumps(self._run_info(wall_s), indent=1) + "\n")
 
     def _run_info(self, wall_s: float) -> dict:

@@ -2,7 +2,8 @@
 
     generate("pear_harvesting", "data/sim/pear_harvesting", frames=300, seed=0)
 
-writes calibration.yaml, sequence.yaml, scene.npz and two traversals, train/ and val/, each with
+writes calibration.yaml, sequence.yaml, scene.npz, ground_truth/ (the inventory: trees.csv,
+fruit.csv, posts.csv) and two traversals, train/ and val/, each with
 GT poses, LiDAR scans, and for the inline camera cam_2: RGB, stereo depth and points, monocular
 inverse depth, simulated segmenter scores, GT labels and GT depth. Everything is a function of
 (preset, frames, val_frames, seed, width, height, min_leg_m, options): the same arguments write
@@ -36,6 +37,7 @@ from scipy.spatial.transform import Rotation
 
 from ..classes import CLASS_NAMES, IGNORE, NUM_CLASSES
 from ..data import formats as F
+from ..data.inventory_files import GROUND_TRUTH_DIR
 from . import camera as C
 from .layout import CAMERA_HZ, LEG_MIN_M, LIDAR_HZ, VAL_OFFSET_M, Layout, plan_layout
 from .lidar import LidarModel, LidarSimulator
@@ -48,7 +50,7 @@ from .segmenter import SegmenterModel, confusion, iou_per_class, miou, raw_label
 from .stereo import MAX_DEPTH_M, StereoMatcher, bleed_counts, bleed_fraction, stereo_points
 from .trajectory import Trajectory, path_length, train_route, val_route
 
-GENERATOR_VERSION = 3   # 3: segmenter masks binarized at 0.5 (no score tails), as SAM 3
+GENERATOR_VERSION = 4   # 3: segmenter masks binarized at 0.5 (no score tails), as SAM 3; 4: ground_truth/
 T0_NS = 1_700_000_000_123_456_789
 PERIOD_NS = 100_000_000
 CAMERA_OFFSET_NS = 37_654_321
@@ -144,7 +146,7 @@ def _prepare_output(out: Path, overwrite: bool) -> None:
             raise FileExistsError(f"{out} is not empty; pass overwrite=True (--overwrite) to replace a simulated sequence")
         if not ours:
             raise FileExistsError(f"{out} is not empty and holds no simulated sequence.yaml; refusing to delete it")
-        for name in ("train", "val"):
+        for name in ("train", "val", GROUND_TRUTH_DIR):
             if (out / name).is_dir():
                 shutil.rmtree(out / name)
         for name in ("calibration.yaml", "sequence.yaml", "scene.npz"):
@@ -341,6 +343,7 @@ def generate(preset: str | Preset, out, frames: int = 300, val_frames: int | Non
     for t in ctx.traversals:
         _write_poses(out / t.name, t)
     ctx.orchard.save_truth(out / "scene.npz")
+    ctx.orchard.save_ground_truth(out / GROUND_TRUTH_DIR)
     ctx.calib.save(out / "calibration.yaml")
 
     pooled = _Stats()
@@ -478,7 +481,8 @@ def _write_sequence_yaml(out: Path, preset: Preset, seed: int, width: int, heigh
     doc = {
         **_identity(preset, seed),
         "complete": True,
-        "notes": ("Synthetic orchard (tools/make_orchard.py). Ground truth: labels/, depth_gt/, poses, scene.npz. "
+        "notes": ("Synthetic orchard (tools/make_orchard.py). Ground truth: labels/, depth_gt/, poses, scene.npz, "
+                  "ground_truth/ (trees.csv, fruit.csv, posts.csv). "
                   "See docs/dataset.md, 'Simulated orchard generator'."),
         "image": {"camera": CAM, "width": int(width), "height": int(height)},
         "route": {"min_first_leg_m": float(min_leg_m), "first_leg_m": float(layout.leg_m),

@@ -9,7 +9,7 @@ stands in the sky: a ray that misses the mesh is sky.
 from __future__ import annotations
 
 import io
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
 from enum import IntEnum
 from pathlib import Path
 
@@ -18,6 +18,8 @@ import open3d as o3d
 
 from ..classes import CANOPY, FRUIT, GROUND, IGNORE, TRELLIS, TRUNK
 from ..data.formats import atomic_write_bytes
+from ..data.inventory_files import TRUNK_DIAMETER_HEIGHT_M, Table, make_table, write_inventory
+from ..geometry import hull_volume
 from . import meshes as M
 from .layout import Layout
 from .noise import fbm2, fbm3, hash_unit, value_noise2, value_noise3
@@ -85,10 +87,15 @@ class SceneTruth:
     wire_start: list
     wire_end: list
     wire_row: list
+    tree_trunk_diameter: list = field(default_factory=list)  # at TRUNK_DIAMETER_HEIGHT_M above the base
+    fruit_center: list = field(default_factory=list)         # (x, y, z) per fruit, hanging and fallen
+    fruit_diameter: list = field(default_factory=list)       # widest across the fruit's axis
+    fruit_tree: list = field(default_factory=list)           # index into tree_base of the tree it grew on
+    fruit_fallen: list = field(default_factory=list)
 
     @staticmethod
     def empty() -> "SceneTruth":
-        return SceneTruth(*([] for _ in range(12)))
+        return SceneTruth(*([] for _ in fields(SceneTruth)))
 
 
 @dataclass
@@ -156,6 +163,37 @@ class Orchard:
             ground_x=gx, ground_y=gy, ground_z=self.terrain.low(GX, GY),
         )
         atomic_write_bytes(path, buf.getvalue())
+
+    def inventory_truth(self) -> dict[str, Table]:
+        """The orchard's inventory tables (data.inventory_files): every tree, fruit and post."""
+        tr = self.truth
+        base = np.asarray(tr.tree_base, np.float64).reshape(-1, 3)
+        fruit = np.asarray(tr.fruit_center, np.float64).reshape(-1, 3)
+        fruit_tree, fallen = np.asarray(tr.fruit_tree, np.int64), np.asarray(tr.fruit_fallen, np.int64)
+        posts = np.asarray(tr.post_base, np.float64).reshape(-1, 3)
+        trees = make_table(
+            "trees", tree_id=np.arange(len(base)), row=tr.tree_row, trunk_x=base[:, 0], trunk_y=base[:, 1],
+            trunk_z=base[:, 2], trunk_diameter_m=tr.tree_trunk_diameter, trunk_height_m=tr.tree_trunk_height,
+            tree_height_m=tr.tree_height, canopy_volume_m3=self._canopy_volumes(),
+            fruit_count=np.bincount(fruit_tree[fallen == 0], minlength=len(base)))
+        return {"trees": trees,
+                "fruit": make_table("fruit", x=fruit[:, 0], y=fruit[:, 1], z=fruit[:, 2],
+                                    diameter_m=tr.fruit_diameter, tree_id=fruit_tree, fallen=fallen),
+                "posts": make_table("posts", post_id=np.arange(len(posts)), row=tr.post_row, x=posts[:, 0],
+                                    y=posts[:, 1], z=posts[:, 2], height_m=tr.post_height)}
+
+    def _canopy_volumes(self) -> np.ndarray:
+        """(trees,) convex-hull volume [m^3] of each tree's canopy-class triangles' vertices."""
+        m = self.mesh
+        canopy = m.tri_class == CANOPY
+        out = np.zeros(len(self.truth.tree_instance))
+        for k, inst in enumerate(self.truth.tree_instance):
+            out[k] = hull_volume(m.vertices[np.unique(m.faces[canopy & (m.tri_instance == inst)])].astype(np.float64))
+        return out
+
+    def save_ground_truth(self, folder: Path) -> None:
+        """ground_truth/trees.csv, fruit.csv, posts.csv (docs/dataset.md)."""
+        write_inventory(folder, self.inventory_truth())
 
 
 # --------------------------------------------------------------------------------------------
@@ -240,6 +278,13 @@ class _Tree:
         xy = self.base[None, :2] + self.lean[None, :] * z_rel[:, None] + wig
         return np.concatenate([xy, (self.base[2] + z_rel)[:, None]], 1)
 
+    def trunk_radius_at(self, z_rel: np.ndarray) -> np.ndarray:
+        """Trunk radius [m] at heights above the base (N,): tapering by 22 % up to the first
+        branch, with a 4 % ripple."""
+        z_rel = np.asarray(z_rel, np.float64)
+        return (self.trunk_radius * (1.0 - 0.22 * np.clip(z_rel, 0, None) / self.trunk_height)
+                * (1.0 + 0.04 * np.sin(z_rel * 17.0 + self.phase[0])))
+
     def leader_radius(self, z_rel: np.ndarray, r_top: float) -> np.ndarray:
         """Radius of the central leader at heights above the base (N,): from 0.85 x the trunk's
         top radius `r_top` tapering to 6 mm at the top."""
@@ -285,6 +330,8 @@ def _add_tree(b: M.MeshBuilder, rng: np.random.Generator, preset: Preset, base: 
     truth.tree_trunk_height.append(float(tree.trunk_height))
     truth.tree_height.append(float(tree.height))
     truth.tree_instance.append(tree.inst)
+    truth.tree_trunk_diameter.append(float(2.0 * tree.trunk_radius_at(np.array([TRUNK_DIAMETER_HEIGHT_M]))[0]))
+    tree_index = len(truth.tree_base) - 1
     r_top = _add_trunk(b, rng, sp, tree, seed + 1)
     if sp.crown == "ellipsoid":
         _add_ellipsoid_crown(b, rng, preset, tree.axis(np.array([tree.trunk_height]))[0],
@@ -300,9 +347,9 @@ def _add_tree(b: M.MeshBuilder, rng: np.random.Generator, preset: Preset, base: 
         _add_flowers(b, rng, sp, st.flowers_per_tree, tree, scaffolds)
     nf = rng.integers(st.fruit_per_tree[0], st.fruit_per_tree[1] + 1) if st.fruit_per_tree[1] else 0
     if nf:
-        _add_hanging_fruit(b, rng, sp, nf, tree, scaffolds, seed)
+        _add_hanging_fruit(b, rng, sp, nf, tree, scaffolds, seed, truth, tree_index)
     if st.fallen_fruit_per_tree:
-        _add_fallen_fruit(b, rng, sp, st.fallen_fruit_per_tree, base, terrain, seed)
+        _add_fallen_fruit(b, rng, sp, st.fallen_fruit_per_tree, base, terrain, seed, truth, tree_index)
 
 
 def _add_trunk(b: M.MeshBuilder, rng: np.random.Generator, sp: Species, tree: _Tree, seed: int) -> float:
@@ -311,8 +358,7 @@ def _add_trunk(b: M.MeshBuilder, rng: np.random.Generator, sp: Species, tree: _T
     h_t = tree.trunk_height
     zt = np.linspace(-0.15, h_t, max(8, int((h_t + 0.15) / 0.025)))
     pts = tree.axis(zt)
-    rad = (tree.trunk_radius * (1.0 - 0.22 * np.clip(zt, 0, None) / h_t)
-           * (1.0 + 0.04 * np.sin(zt * 17.0 + tree.phase[0])))
+    rad = tree.trunk_radius_at(zt)
     v, f = M.tubes(pts[None], rad[None], 12, cap=False)
     b.add(v, f, _bark_colors(v, sp.bark_rgb, seed), TRUNK, Material.TRUNK, tree.inst,
           jitter=_jitter(rng, Material.TRUNK, len(f)), smooth=True)
@@ -422,8 +468,15 @@ def _add_flowers(b: M.MeshBuilder, rng: np.random.Generator, sp: Species, n: int
     b.add(v, f, col, CANOPY, Material.FLOWER, tree.inst, jitter=_jitter(rng, Material.FLOWER, len(f)))
 
 
+def _record_fruit(truth: SceneTruth, centers: np.ndarray, radii: np.ndarray, tree_index: int, fallen: bool) -> None:
+    truth.fruit_center.extend(centers.tolist())
+    truth.fruit_diameter.extend((2.0 * radii).tolist())
+    truth.fruit_tree.extend([tree_index] * len(centers))
+    truth.fruit_fallen.extend([int(fallen)] * len(centers))
+
+
 def _add_hanging_fruit(b: M.MeshBuilder, rng: np.random.Generator, sp: Species, n: int, tree: _Tree,
-                       scaffolds: _Scaffolds, seed: int) -> None:
+                       scaffolds: _Scaffolds, seed: int, truth: SceneTruth, tree_index: int) -> None:
     """Up to n fruit hanging 1-5 cm below the branches, none reaching below the canopy band."""
     # 30 % more candidates than fruit, so that dropping those too low still leaves about n
     p, _ = scaffolds.hosts(rng, tree, int(n * 1.3), 0.2)
@@ -432,11 +485,12 @@ def _add_hanging_fruit(b: M.MeshBuilder, rng: np.random.Generator, sp: Species, 
     c[:, :2] += rng.normal(0, 0.04, (len(p), 2))
     keep = c[:, 2] - r * sp.fruit_elongation > tree.zmin
     c, r = c[keep][:n], r[keep][:n]
+    _record_fruit(truth, c, r, tree_index, fallen=False)
     _add_fruit(b, rng, sp, c, r, seed)
 
 
 def _add_fallen_fruit(b: M.MeshBuilder, rng: np.random.Generator, sp: Species, mean: float, base: np.ndarray,
-                      terrain: Terrain, seed: int) -> None:
+                      terrain: Terrain, seed: int, truth: SceneTruth, tree_index: int) -> None:
     """Poisson(`mean`) fruit lying on the ground within 0.1-1 m of the trunk foot `base` (3,)."""
     nff = rng.poisson(mean)
     if nff:
@@ -445,7 +499,9 @@ def _add_fallen_fruit(b: M.MeshBuilder, rng: np.random.Generator, sp: Species, m
         xy = base[None, :2] + np.stack([np.cos(ang), np.sin(ang)], 1) * dist[:, None]
         r = sp.fruit_radius_m * rng.uniform(0.85, 1.1, nff)
         z = terrain.height(xy[:, 0], xy[:, 1]) + 0.6 * r
-        _add_fruit(b, rng, sp, np.concatenate([xy, z[:, None]], 1), r, seed, fallen=True)
+        centers = np.concatenate([xy, z[:, None]], 1)
+        _record_fruit(truth, centers, r, tree_index, fallen=True)
+        _add_fruit(b, rng, sp, centers, r, seed, fallen=True)
 
 
 def _add_ellipsoid_crown(b: M.MeshBuilder, rng: np.random.Generator, preset: Preset, bottom: np.ndarray,

@@ -1,0 +1,241 @@
+"""The per-tree inventory from the semantic cloud (and the Gaussian map's centres, where finer).
+
+1. Ground: the median height of the nearest ground voxels (`GroundModel`); every height below
+   is above it.
+2. Posts: trellis voxels whose 3x3 column holds at least `post_min_levels` distinct 10 cm levels
+   and reaches `post_min_top_m` (wires are rows of one level each, a trunk read as trellis stays
+   low), clustered on the ground plane; a post's foot is its cluster's median xy, its height its
+   highest voxel above the ground.
+3. Trunks: trunk voxels up to `trunk_max_height_m`, seen by `trunk_min_observations` keyframes,
+   with the Gaussian map's trunk centres (the map holds trunks beyond the cloud's stereo range
+   gate), clustered on the ground plane; a cluster with enough of either, spanning
+   `trunk_min_span_m` in height and not at a post, is a tree. Its foot is the axis on the ground:
+   at the depth of the trunk's silhouette seen from the keyframes (`trunk_centre`).
+4. Rows: the trees' nearest-neighbour heading is the row direction; across it, gaps wider than
+   `row_gap_m` separate rows (numbered from the right of the direction).
+5. Crowns: every canopy and fruit voxel goes to the nearest trunk within `crown_reach_m`: tree
+   height = its highest such voxel within `crown_top_radius_m` of the axis; trunk height = its
+   lowest canopy voxel within `first_branch_radius_m` of the axis (the first branch); canopy
+   volume = the convex hull of its canopy voxels.
+6. Fruit: fruit points (the Gaussian map's fruit centres when given: finer than the 10 cm
+   voxels) clustered in 3-D; a cluster is one fruit, its centre the mean, its diameter twice the
+   largest distance from the centre plus one point spacing; below `fruit_fallen_max_height_m`
+   above the ground it has fallen. Each hanging fruit counts for the nearest tree within reach.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..classes import CANOPY, FRUIT, GROUND, TRELLIS, TRUNK
+from ..data.inventory_files import TRUNK_DIAMETER_HEIGHT_M, Table, empty_table, make_table
+from ..geometry import hull_volume
+from .config import InventoryConfig
+from .geometry import GroundModel, circle_diameter, cluster_members, dbscan, row_direction, rows_of
+
+
+@dataclass
+class LabelledPoints:
+    """Points with class ids: the semantic cloud's voxel centres, or the Gaussian map's centres."""
+
+    xyz: np.ndarray                 # (N, 3) float64 world [m]
+    labels: np.ndarray              # (N,) uint8 class ids
+    spacing_m: float                # typical distance between neighbours (voxel size for the cloud)
+    observations: np.ndarray | None = None   # (N,) keyframes that saw each point; None: not known
+
+    def of(self, cls: int, min_observations: int = 0) -> np.ndarray:
+        keep = self.labels == cls
+        if min_observations and self.observations is not None:
+            keep &= self.observations >= min_observations
+        return self.xyz[keep]
+
+
+def _column_levels(xyz: np.ndarray, cell_m: float) -> np.ndarray:
+    """(N,) number of distinct `cell_m` levels among the points in each point's 3x3 column of cells."""
+    ijk = np.floor(xyz / cell_m).astype(np.int64)
+    cells = {}
+    for (i, j, k) in np.unique(ijk, axis=0):
+        cells.setdefault((i, j), set()).add(k)
+    out = np.zeros(len(xyz), np.int64)
+    for n, (i, j, _) in enumerate(ijk):
+        levels = set()
+        for di in (-1, 0, 1):
+            for dj in (-1, 0, 1):
+                levels |= cells.get((i + di, j + dj), set())
+        out[n] = len(levels)
+    return out
+
+
+def detect_posts(cloud: LabelledPoints, fine: LabelledPoints | None, ground: GroundModel, cfg: InventoryConfig
+                 ) -> tuple[Table, np.ndarray]:
+    """Posts from the trellis voxels and the fine trellis points together (module docstring, 2.),
+    and the number of each post's points up to `trunk_max_height_m` (P,)."""
+    trellis = np.concatenate([cloud.of(TRELLIS)] + ([fine.of(TRELLIS)] if fine is not None else []))
+    if len(trellis) == 0:
+        return empty_table("posts"), np.zeros(0, np.int64)
+    h = trellis[:, 2] - np.nan_to_num(ground.height(trellis[:, :2]), nan=trellis[:, 2].min())
+    column = _column_levels(trellis, cloud.spacing_m) >= cfg.post_min_levels
+    pts, h = trellis[column], h[column]
+    feet, heights, low = [], [], []
+    for idx in cluster_members(dbscan(pts[:, :2], cfg.post_cluster_eps_m, 1)):
+        if len(idx) < cfg.post_min_points or h[idx].max() < cfg.post_min_top_m:
+            continue
+        low.append(int((h[idx] <= cfg.trunk_max_height_m).sum()))
+        xy = np.median(pts[idx, :2], axis=0)
+        feet.append([*xy, pts[idx[np.argmax(h[idx])], 2] - h[idx].max()])   # the ground under the post
+        heights.append(h[idx].max() + 0.5 * cloud.spacing_m)   # the top voxel holds the top
+    f = np.array(feet).reshape(-1, 3)
+    return make_table("posts", post_id=np.arange(len(f)), row=np.zeros(len(f), np.int64), x=f[:, 0], y=f[:, 1],
+                      z=f[:, 2], height_m=heights), np.asarray(low, np.int64)
+
+
+def _trunk_clusters(cloud: LabelledPoints, fine: LabelledPoints | None, ground: GroundModel,
+                    cfg: InventoryConfig) -> list[np.ndarray]:
+    """The trunk points (M_k, 3) of each tree: the cloud's trunk voxels and the fine trunk points
+    (Gaussian centres) together, clustered on the ground plane; a cluster is a trunk when it holds
+    `trunk_min_voxels` voxels or `trunk_min_fine_points` fine points and spans `trunk_min_span_m`
+    in height. Each trunk's points are its fine points where it has
+    enough of them (finer than the voxel grid), else its voxels."""
+    voxels = cloud.of(TRUNK, cfg.trunk_min_observations)
+    finer = fine.of(TRUNK) if fine is not None else np.zeros((0, 3))
+    trunk = np.concatenate([voxels, finer])
+    is_fine = np.arange(len(trunk)) >= len(voxels)
+    if len(trunk) == 0:
+        return []
+    g = ground.height(trunk[:, :2])
+    low = ~np.isfinite(g) | (trunk[:, 2] - np.nan_to_num(g) <= cfg.trunk_max_height_m)
+    trunk, is_fine = trunk[low], is_fine[low]
+    out = []
+    for idx in cluster_members(dbscan(trunk[:, :2], cfg.trunk_cluster_eps_m, 1)):
+        n_fine = int(is_fine[idx].sum())
+        pts = trunk[idx[is_fine[idx]]] if n_fine >= cfg.trunk_min_fine_points else trunk[idx[~is_fine[idx]]]
+        enough = n_fine >= cfg.trunk_min_fine_points or len(idx) - n_fine >= cfg.trunk_min_voxels
+        if enough and np.ptp(pts[:, 2]) >= cfg.trunk_min_span_m:
+            out.append(pts)
+    return out
+
+
+def _separate(trunks: list[np.ndarray], posts: Table, post_low: np.ndarray, cfg: InventoryConfig
+              ) -> tuple[list[np.ndarray], Table]:
+    """A trunk and a post closer than `post_exclusion_m` are one object, read as both (a post's
+    foot labelled trunk, a leader labelled trellis): a tree when its trunk points outnumber
+    `post_trunk_ratio` times the post's points up to the trunk band's top, else a post. Returns the trunks and posts kept (posts renumbered)."""
+    if not trunks or not len(post_low):
+        return trunks, posts
+    feet = np.array([np.median(p[:, :2], axis=0) for p in trunks])
+    d, j = cKDTree(np.column_stack([posts["x"], posts["y"]])).query(feet)
+    close = d < cfg.post_exclusion_m
+    trunk_count = np.array([len(p) for p in trunks])
+    tree_wins = close & (trunk_count > cfg.post_trunk_ratio * post_low[j])
+    keep_trunk = ~close | tree_wins
+    keep_post = ~np.isin(np.arange(len(post_low)), j[tree_wins])
+    kept = {c: v[keep_post] for c, v in posts.items()}
+    kept["post_id"] = np.arange(int(keep_post.sum()))
+    return [p for p, k in zip(trunks, keep_trunk) if k], kept
+
+
+def trunk_centre(points: np.ndarray, viewpoints: np.ndarray, cfg: InventoryConfig) -> np.ndarray:
+    """(2,) trunk axis xy from its (M, 3) surface points seen from the (K, 2) viewpoints' side.
+
+    The points lie on the side facing the cameras, so their median is nearer to the cameras than
+    the axis by about a radius (more with stereo noise in front of the surface). The axis lies
+    at the depth of the silhouette, the trunk's sides, where the deepest surface points are: the
+    `trunk_silhouette_percentile` of the points' depth along the mean viewing direction (from
+    viewpoints within `view_range_m`). Across that direction: the median. Without viewpoints in
+    range: the median."""
+    centre = np.median(points[:, :2], axis=0)
+    v = viewpoints - centre
+    r = np.linalg.norm(v, axis=1)
+    near = (r <= cfg.view_range_m) & (r > 0)
+    if not near.any():
+        return centre
+    towards = (v[near] / r[near, None]).mean(axis=0)
+    if np.linalg.norm(towards) < 1e-6:   # seen from all around: the median is unbiased
+        return centre
+    away = -towards / np.linalg.norm(towards)
+    depth = (points[:, :2] - centre) @ away
+    return centre + away * np.percentile(depth, cfg.trunk_silhouette_percentile)
+
+
+def _trunk_diameter(fine: LabelledPoints | None, foot: np.ndarray) -> float:
+    """Trunk diameter [m] at TRUNK_DIAMETER_HEIGHT_M: a circle through the fine trunk points within
+    0.1 m of that height and 0.25 m of the axis; NaN without fine points there."""
+    if fine is None:
+        return float("nan")
+    pts = fine.of(TRUNK)
+    near = ((np.abs(pts[:, 2] - foot[2] - TRUNK_DIAMETER_HEIGHT_M) <= 0.1)
+            & (np.linalg.norm(pts[:, :2] - foot[:2], axis=1) <= 0.25))
+    return circle_diameter(pts[near, :2])
+
+
+def _crowns(cloud: LabelledPoints, feet: np.ndarray, cfg: InventoryConfig) -> dict[str, np.ndarray]:
+    """Tree height, trunk height and canopy volume per tree (T,) from its canopy and fruit voxels."""
+    n = len(feet)
+    height, first_branch, volume = np.full(n, np.nan), np.full(n, np.nan), np.zeros(n)
+    crown = np.concatenate([cloud.of(CANOPY), cloud.of(FRUIT)])
+    is_canopy = np.arange(len(crown)) < len(cloud.of(CANOPY))
+    if n == 0 or len(crown) == 0:
+        return {"tree_height_m": height, "trunk_height_m": first_branch, "canopy_volume_m3": volume}
+    d, owner = cKDTree(feet[:, :2]).query(crown[:, :2], distance_upper_bound=cfg.crown_reach_m)
+    for t in range(n):
+        mine = owner == t
+        pts = crown[mine]
+        if not len(pts):
+            continue
+        r = d[mine]
+        rel = pts[:, 2] - feet[t, 2]
+        top = r <= cfg.crown_top_radius_m
+        height[t] = rel[top].max() + 0.5 * cloud.spacing_m if top.any() else np.nan
+        low = (r <= cfg.first_branch_radius_m) & is_canopy[mine]
+        first_branch[t] = rel[low].min() - 0.5 * cloud.spacing_m if low.any() else np.nan
+        volume[t] = hull_volume(pts[is_canopy[mine]])
+    return {"tree_height_m": height, "trunk_height_m": first_branch, "canopy_volume_m3": volume}
+
+
+def detect_fruit(points: LabelledPoints, ground: GroundModel, cfg: InventoryConfig) -> dict[str, np.ndarray]:
+    """Fruit centres (F, 3), diameters (F,) and fallen flags (F,) from the fruit-labelled points."""
+    fruit = points.of(FRUIT)
+    centres, diameters = [], []
+    for idx in cluster_members(dbscan(fruit, cfg.fruit_cluster_eps_m, 1)):
+        c = fruit[idx].mean(axis=0)
+        centres.append(c)
+        diameters.append(2.0 * np.linalg.norm(fruit[idx] - c, axis=1).max() + points.spacing_m)
+    c = np.array(centres).reshape(-1, 3)
+    g = ground.height(c[:, :2])
+    fallen = np.isfinite(g) & (c[:, 2] - g <= cfg.fruit_fallen_max_height_m)
+    return {"xyz": c, "diameter_m": np.asarray(diameters, np.float64), "fallen": fallen.astype(np.int64)}
+
+
+def build_inventory(cloud: LabelledPoints, cfg: InventoryConfig = InventoryConfig(),
+                    fine: LabelledPoints | None = None, viewpoints: np.ndarray | None = None) -> dict[str, Table]:
+    """The trees, fruit and posts tables (data.inventory_files) of a labelled cloud; `fine`: the
+    Gaussian map's labelled centres, for trunks, posts, fruit and trunk diameters (NaN diameters
+    without it); `viewpoints`: (K, 2) xy of the keyframe cameras, which side the trunks were seen
+    from (`trunk_centre`; None: the trunk points' median)."""
+    viewpoints = np.zeros((0, 2)) if viewpoints is None else np.asarray(viewpoints, np.float64).reshape(-1, 2)
+    ground = GroundModel(cloud.of(GROUND), cfg.ground_neighbours, cfg.ground_radius_m)
+    posts, post_low = detect_posts(cloud, fine, ground, cfg)
+    trunks, posts = _separate(_trunk_clusters(cloud, fine, ground, cfg), posts, post_low, cfg)
+    posts_xy = np.column_stack([posts["x"], posts["y"]])
+    feet_xy = np.array([trunk_centre(p, viewpoints, cfg) for p in trunks]).reshape(-1, 2)
+    gz = ground.height(feet_xy)
+    lowest = np.array([p[:, 2].min() - 0.5 * cloud.spacing_m for p in trunks])
+    feet = np.column_stack([feet_xy, np.where(np.isfinite(gz), gz, lowest) if len(trunks) else np.zeros(0)])
+    direction = row_direction(feet_xy)
+    rows = rows_of(feet_xy, direction, cfg.row_gap_m)
+    if len(posts_xy):   # a post belongs to the row of its nearest tree (posts stand in the rows)
+        posts["row"] = rows[cKDTree(feet_xy).query(posts_xy)[1]] if len(feet_xy) else posts["row"]
+    fruit = detect_fruit(fine if fine is not None and len(fine.of(FRUIT)) else cloud, ground, cfg)
+    fruit_tree = np.full(len(fruit["xyz"]), -1, np.int64)
+    if len(feet) and len(fruit_tree):
+        d, i = cKDTree(feet_xy).query(fruit["xyz"][:, :2], distance_upper_bound=cfg.crown_reach_m)
+        fruit_tree = np.where(np.isfinite(d), i, -1)
+    hanging = fruit_tree[(fruit["fallen"] == 0) & (fruit_tree >= 0)]
+    trees = make_table("trees", tree_id=np.arange(len(feet)), row=rows, trunk_x=feet[:, 0], trunk_y=feet[:, 1],
+                       trunk_z=feet[:, 2], trunk_diameter_m=[_trunk_diameter(fine, f) for f in feet],
+                       fruit_count=np.bincount(hanging, minlength=len(feet)), **_crowns(cloud, feet, cfg))
+    return {"trees": trees, "posts": posts,
+            "fruit": make_table("fruit", x=fruit["xyz"][:, 0], y=fruit["xyz"][:, 1], z=fruit["xyz"][:, 2],
+                                diameter_m=fruit["diameter_m"], tree_id=fruit_tree, fallen=fruit["fallen"])}

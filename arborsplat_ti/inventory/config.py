@@ -1,0 +1,44 @@
+"""Parameters of the per-tree inventory (`--set inventory.KEY=VALUE`); metres, world frame z-up.
+
+Heights are above the local ground, which is estimated from the cloud's ground voxels. The
+defaults are set from the generator's orchards (trunks 0.6-0.95 m to the first branch, posts
+3.0-3.3 m, trees 0.9-1.5 m apart in rows 3.2-3.8 m apart, fruit 7-8 cm) and a 10 cm voxel cloud.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+
+@dataclass(frozen=True)
+class InventoryConfig:
+    enabled: bool = True                # written by every run that fused
+    # Ground model: the median height of the nearest ground voxels.
+    ground_neighbours: int = 16
+    ground_radius_m: float = 2.0        # farther ground voxels do not count; none: the lowest point nearby
+    # Trunks: columns of trunk voxels, clustered on the ground plane (Open3D DBSCAN).
+    trunk_max_height_m: float = 1.4     # trunk voxels above this are not searched (crown, noise)
+    trunk_cluster_eps_m: float = 0.15   # neighbours within: face and diagonal neighbours of a 10 cm grid
+    trunk_min_voxels: int = 3
+    trunk_min_fine_points: int = 15     # or this many of the map's trunk Gaussians
+    trunk_min_span_m: float = 0.25      # vertical extent of a trunk cluster (voxel centres)
+    trunk_min_observations: int = 2     # voxels seen from fewer keyframes are left out (stray matches)
+    trunk_silhouette_percentile: float = 75.0   # depth of the sides among the surface points (stereo bleed lies behind)
+    view_range_m: float = 8.0           # keyframes within this distance say which side a trunk was seen from
+    # Posts: trellis voxels in columns that reach high above the trunks (wires are thin rows).
+    post_min_levels: int = 8            # distinct 10 cm levels in the column (3x3 cells) of trellis voxels
+    post_min_top_m: float = 1.5         # the column must reach this high (trunks mislabelled trellis do not)
+    post_cluster_eps_m: float = 0.2
+    post_min_points: int = 5            # voxels and fine points of a post's cluster
+    post_exclusion_m: float = 0.3       # a trunk and a post this close are one object: which?
+    post_trunk_ratio: float = 2.0       # a tree if its trunk points outnumber this x the post's low points
+    # Crowns: canopy and fruit voxels go to the nearest trunk within reach.
+    crown_reach_m: float = 1.2
+    crown_top_radius_m: float = 0.6     # the top is searched within this radius of the trunk axis
+    first_branch_radius_m: float = 0.3  # the first branch: lowest canopy voxel this close to the axis
+    # Fruit: fruit-labelled points clustered in 3-D; lower than this above ground: fallen.
+    fruit_cluster_eps_m: float = 0.15
+    fruit_fallen_max_height_m: float = 0.3
+    row_gap_m: float = 1.0              # trunks farther apart across the row direction: another row
+
+    def to_dict(self) -> dict:
+        return asdict(self)

@@ -1,0 +1,96 @@
+"""Geometry the inventory is built from: the ground height, clusters, rows, hull volumes.
+
+Clustering is Open3D's DBSCAN, neighbour queries scipy's cKDTree (hull volumes:
+`arborsplat_ti.geometry.hull_volume`, Qhull). Points are (N, 3) float64, world frame, metres, z up.
+"""
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
+
+
+def dbscan(points: np.ndarray, eps_m: float, min_points: int) -> np.ndarray:
+    """(N,) int cluster ids of (N, 2 or 3) points (-1: noise), Open3D's DBSCAN; 2-D points are
+    clustered on the plane z = 0."""
+    if len(points) == 0:
+        return np.zeros(0, np.int64)
+    p = np.zeros((len(points), 3))
+    p[:, : points.shape[1]] = points
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
+    return np.asarray(cloud.cluster_dbscan(eps=eps_m, min_points=min_points, print_progress=False), np.int64)
+
+
+def cluster_members(ids: np.ndarray) -> list[np.ndarray]:
+    """Indices of each cluster (id >= 0), in id order."""
+    if not len(ids) or ids.max() < 0:
+        return []
+    order = np.argsort(ids, kind="stable")
+    bounds = np.searchsorted(ids[order], np.arange(ids.max() + 2))
+    return [order[bounds[k]:bounds[k + 1]] for k in range(ids.max() + 1)]
+
+
+class GroundModel:
+    """Ground height at any xy: the median z of the `k` nearest ground points within `radius_m`;
+    where there are none, NaN."""
+
+    def __init__(self, ground_xyz: np.ndarray, k: int, radius_m: float):
+        self.z = ground_xyz[:, 2]
+        self.tree = cKDTree(ground_xyz[:, :2]) if len(ground_xyz) else None
+        self.k, self.radius_m = k, radius_m
+
+    def height(self, xy: np.ndarray) -> np.ndarray:
+        """(M, 2) -> (M,) ground z [m] (NaN where no ground point is within the radius)."""
+        if self.tree is None or len(xy) == 0:
+            return np.full(len(xy), np.nan)
+        k = min(self.k, len(self.z))
+        d, i = self.tree.query(xy, k=k, distance_upper_bound=self.radius_m)
+        d, i = d.reshape(len(xy), k), i.reshape(len(xy), k)
+        z = np.where(np.isfinite(d), self.z[np.minimum(i, len(self.z) - 1)], np.nan)
+        out = np.full(len(xy), np.nan)
+        some = np.isfinite(d).any(axis=1)
+        out[some] = np.nanmedian(z[some], axis=1)
+        return out
+
+
+def row_direction(xy: np.ndarray) -> np.ndarray:
+    """(2,) unit direction of the rows through the (N, 2) trunk positions: the heading (mod 180°,
+    5° bins) most common among each trunk's vector to its nearest neighbour, the next tree in
+    its row; +x when there are fewer than two trunks."""
+    if len(xy) < 2:
+        return np.array([1.0, 0.0])
+    _, j = cKDTree(xy).query(xy, k=2)
+    v = xy[j[:, 1]] - xy
+    heading = np.mod(np.arctan2(v[:, 1], v[:, 0]), np.pi)
+    hist, edges = np.histogram(heading, bins=36, range=(0, np.pi))
+    a = heading[(heading >= edges[hist.argmax()]) & (heading <= edges[hist.argmax() + 1])].mean()
+    d = np.array([np.cos(a), np.sin(a)])
+    return d if d[np.abs(d).argmax()] > 0 else -d
+
+
+def rows_of(xy: np.ndarray, direction: np.ndarray, gap_m: float) -> np.ndarray:
+    """(N,) row index of each (N, 2) position: positions sorted across `direction` (its left
+    normal) start a new row after a gap wider than `gap_m`; rows numbered from the right."""
+    if len(xy) == 0:
+        return np.zeros(0, np.int64)
+    across = xy @ np.array([-direction[1], direction[0]])
+    order = np.argsort(across)
+    row_sorted = np.concatenate([[0], np.cumsum(np.diff(across[order]) > gap_m)])
+    rows = np.empty(len(xy), np.int64)
+    rows[order] = row_sorted
+    return rows
+
+
+def circle_diameter(xy: np.ndarray) -> float:
+    """Diameter [m] of the least-squares circle (algebraic fit) through (N, 2) points; NaN when
+    fewer than 3 points or collinear."""
+    if len(xy) < 3:
+        return float("nan")
+    c = xy.mean(axis=0)
+    p = xy - c
+    A = np.column_stack([2 * p, np.ones(len(p))])
+    sol, _, rank, _ = np.linalg.lstsq(A, (p ** 2).sum(axis=1), rcond=None)
+    if rank < 3:
+        return float("nan")
+    r2 = sol[2] + sol[0] ** 2 + sol[1] ** 2
+    return float(2.0 * np.sqrt(r2)) if r2 > 0 else float("nan")
