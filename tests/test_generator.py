@@ -341,3 +341,48 @@ def test_scene_heights_match_the_paper_bands(pear, apple):
             assert np.sum(h[c] < sp.canopy_min_m - 0.06) <= 0.002 * max(1, c.sum())
             assert np.sum(h[t] > sp.trunk_max_m + 0.06) <= 0.002 * max(1, t.sum())
             assert not np.any((gt == IGNORE) & ~np.isfinite(h))   # outside-the-orchard pixels have depth
+
+
+def test_ground_truth_inventory_tables(pear):
+    """ground_truth/*.csv hold scene.npz's trees and posts, and every fruit where the labels see it."""
+    from arborsplat_ti.classes import FRUIT
+    from arborsplat_ti.data.inventory_files import read_inventory
+
+    gt = read_inventory(pear / "ground_truth")
+    z = np.load(pear / "scene.npz")
+    trees, posts, fruit = gt["trees"], gt["posts"], gt["fruit"]
+    sp = get_preset("pear_harvesting").species
+    np.testing.assert_allclose(np.column_stack([trees["trunk_x"], trees["trunk_y"], trees["trunk_z"]]),
+                               z["tree_base"], atol=1e-4)
+    np.testing.assert_allclose(trees["tree_height_m"], z["tree_height"], atol=1e-4)
+    np.testing.assert_allclose(posts["height_m"], z["post_height"], atol=1e-4)
+    assert ((trees["trunk_diameter_m"] > 2 * sp.trunk_radius_m * 0.75)
+            & (trees["trunk_diameter_m"] < 2 * sp.trunk_radius_m * 1.2)).all()
+    assert (trees["canopy_volume_m3"] > 0.2).all() and (trees["canopy_volume_m3"] < 10).all()
+    hanging = fruit["fallen"] == 0
+    assert trees["fruit_count"].sum() == hanging.sum() > 0 and (fruit["fallen"] == 1).any()
+    assert ((fruit["diameter_m"] > 1.6 * sp.fruit_radius_m) & (fruit["diameter_m"] < 2.4 * sp.fruit_radius_m)).all()
+    tid = fruit["tree_id"]
+    above = fruit["z"] - trees["trunk_z"][tid]
+    assert (above[hanging] > sp.canopy_min_m).all() and (above[~hanging] < 0.15).all()
+    # a hanging fruit whose front surface the ground-truth depth sees at its centre's pixel is mostly labelled
+    # fruit there (the rest: a leaf touching it; fruit covers 0.6 % of the pixels, so a misplaced table scores ~0)
+    seq = open_sequence(pear)
+    cam = seq.calibration.cameras["cam_2"]
+    trav = seq.traversals["train"]
+    centres = np.column_stack([fruit["x"], fruit["y"], fruit["z"]])[hanging]
+    front = 0.5 * fruit["diameter_m"][hanging]
+    hits = fruit_pixels = 0
+    for f in trav.inline_frames[::6]:
+        T_cw = np.linalg.inv(trav.gt_pose_at(f.stamp_ns) @ cam.T_robot_cam)
+        pc = centres @ T_cw[:3, :3].T + T_cw[:3, 3]
+        ok = pc[:, 2] > 0.3
+        u = np.floor(pc[ok, 0] / pc[ok, 2] * cam.K[0, 0] + cam.K[0, 2]).astype(int)
+        v = np.floor(pc[ok, 1] / pc[ok, 2] * cam.K[1, 1] + cam.K[1, 2]).astype(int)
+        inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        depth, labels = f.depth_gt_m, f.labels_gt
+        d = depth[v[inside], u[inside]]
+        seen = np.abs(d - (pc[ok, 2][inside] - front[ok][inside])) < 0.03
+        hits += int(seen.sum())
+        fruit_pixels += int((labels[v[inside], u[inside]][seen] == FRUIT).sum())
+    assert hits >= 20 and fruit_pixels >= 0.7 * hits

@@ -198,7 +198,9 @@ def detect_fruit(points: LabelledPoints, ground: GroundModel, cfg: InventoryConf
     """Fruit centres (F, 3), diameters (F,) and fallen flags (F,) from the fruit-labelled points."""
     fruit = points.of(FRUIT)
     centres, diameters = [], []
-    for idx in cluster_members(dbscan(fruit, cfg.fruit_cluster_eps_m, 1)):
+    # at least face and edge neighbours of the voxel grid: one fruit fills one or two voxels
+    eps = max(cfg.fruit_cluster_eps_m, 1.5 * points.spacing_m)
+    for idx in cluster_members(dbscan(fruit, eps, 1)):
         c = fruit[idx].mean(axis=0)
         centres.append(c)
         diameters.append(2.0 * np.linalg.norm(fruit[idx] - c, axis=1).max() + points.spacing_m)

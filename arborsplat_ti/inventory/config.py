@@ -36,7 +36,7 @@ class InventoryConfig:
     crown_top_radius_m: float = 0.6     # the top is searched within this radius of the trunk axis
     first_branch_radius_m: float = 0.3  # the first branch: lowest canopy voxel this close to the axis
     # Fruit: fruit-labelled points clustered in 3-D; lower than this above ground: fallen.
-    fruit_cluster_eps_m: float = 0.15
+    fruit_cluster_eps_m: float = 0.05   # Gaussian centres (at least 1.5 voxels for the cloud)
     fruit_fallen_max_height_m: float = 0.3
     row_gap_m: float = 1.0              # trunks farther apart across the row direction: another row
 
