@@ -26,7 +26,7 @@ def _centre(v: np.ndarray) -> np.ndarray:
 
 
 def _orchard() -> tuple[SemanticCloudPoints, dict]:
-    """Two rows of three trees (trunk columns, a canopy shell up to TREE_TOP, two fruit each),
+    """Two rows of three trees (trunk columns, a leader and a canopy shell up to TREE_TOP, two fruit each),
     posts at both row ends with three wires along the row, and a ground plane at z = 0."""
     parts, truth = [], {"trees": [], "posts": [], "fruit": []}
     gx, gy = np.meshgrid(np.arange(-3, 6, VOXEL), np.arange(-2, 6, VOXEL))
@@ -41,7 +41,9 @@ def _orchard() -> tuple[SemanticCloudPoints, dict]:
             for zz in np.arange(TRUNK_TOP + 0.1, TREE_TOP, 0.2):
                 r = 0.5 * np.sin(np.pi * (zz - TRUNK_TOP) / (TREE_TOP - TRUNK_TOP)) + 0.1
                 parts.append((np.column_stack([x + r * np.cos(a), y + r * np.sin(a), np.full(40, zz)]), CANOPY))
-            parts.append((np.array([[x + 0.05, y + 0.05, TREE_TOP - 0.05]]), CANOPY))
+            leader = np.arange(TRUNK_TOP, TREE_TOP, VOXEL) + 0.05     # the central leader, on the axis
+            parts.append((np.column_stack([np.full(len(leader), x + 0.05), np.full(len(leader), y + 0.05), leader]),
+                          CANOPY))
             fruit = np.array([[x + 0.45, y + 0.05, 1.55], [x - 0.35, y + 0.05, 1.95]])
             parts.append((fruit, FRUIT))
             truth["fruit"] += fruit.tolist()
@@ -198,3 +200,13 @@ def test_run_inventory_writes_the_tables(tmp_path):
     tables = run_inventory(tmp_path)
     back = read_inventory(tmp_path / "inventory")
     assert len(back["trees"]["tree_id"]) == len(tables["trees"]["tree_id"]) == 6
+
+
+def test_a_post_whose_foot_reads_trunk_stays_a_post():
+    cloud, truth = _orchard()
+    x, y = truth["posts"][0]
+    foot = (np.hypot(cloud.xyz[:, 0] - x, cloud.xyz[:, 1] - y) < 0.01) & (cloud.xyz[:, 2] < 0.8)
+    cloud.labels[foot] = TRUNK
+    inv = build_inventory(LabelledPoints(cloud.xyz, cloud.labels, VOXEL, cloud.observations))
+    assert len(inv["trees"]["tree_id"]) == 6 and len(inv["posts"]["post_id"]) == 4
+    assert _nearest(np.column_stack([inv["posts"]["x"], inv["posts"]["y"]]), truth["posts"]).max() < 0.05

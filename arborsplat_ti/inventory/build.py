@@ -69,26 +69,31 @@ def _column_levels(xyz: np.ndarray, cell_m: float) -> np.ndarray:
 
 
 def detect_posts(cloud: LabelledPoints, fine: LabelledPoints | None, ground: GroundModel, cfg: InventoryConfig
-                 ) -> tuple[Table, np.ndarray]:
-    """Posts from the trellis voxels and the fine trellis points together (module docstring, 2.),
-    and the number of each post's points up to `trunk_max_height_m` (P,)."""
+                 ) -> Table:
+    """Posts from the trellis voxels and the fine trellis points together (module docstring, 2.);
+    of two closer than `post_min_spacing_m` (one post smeared by stereo noise) the larger is kept."""
     trellis = np.concatenate([cloud.of(TRELLIS)] + ([fine.of(TRELLIS)] if fine is not None else []))
     if len(trellis) == 0:
-        return empty_table("posts"), np.zeros(0, np.int64)
+        return empty_table("posts")
     h = trellis[:, 2] - np.nan_to_num(ground.height(trellis[:, :2]), nan=trellis[:, 2].min())
     column = _column_levels(trellis, cloud.spacing_m) >= cfg.post_min_levels
     pts, h = trellis[column], h[column]
-    feet, heights, low = [], [], []
+    feet, heights, sizes = [], [], []
     for idx in cluster_members(dbscan(pts[:, :2], cfg.post_cluster_eps_m, 1)):
         if len(idx) < cfg.post_min_points or h[idx].max() < cfg.post_min_top_m:
             continue
-        low.append(int((h[idx] <= cfg.trunk_max_height_m).sum()))
+        sizes.append(len(idx))
         xy = np.median(pts[idx, :2], axis=0)
         feet.append([*xy, pts[idx[np.argmax(h[idx])], 2] - h[idx].max()])   # the ground under the post
         heights.append(h[idx].max() + 0.5 * cloud.spacing_m)   # the top voxel holds the top
-    f = np.array(feet).reshape(-1, 3)
+    f, heights = np.array(feet).reshape(-1, 3), np.asarray(heights)
+    keep = []
+    for k in np.argsort(sizes)[::-1]:
+        if all(np.linalg.norm(f[k, :2] - f[m, :2]) >= cfg.post_min_spacing_m for m in keep):
+            keep.append(k)
+    f, heights = f[sorted(keep)], heights[sorted(keep)]
     return make_table("posts", post_id=np.arange(len(f)), row=np.zeros(len(f), np.int64), x=f[:, 0], y=f[:, 1],
-                      z=f[:, 2], height_m=heights), np.asarray(low, np.int64)
+                      z=f[:, 2], height_m=heights)
 
 
 def _trunk_clusters(cloud: LabelledPoints, fine: LabelledPoints | None, ground: GroundModel,
@@ -117,23 +122,50 @@ def _trunk_clusters(cloud: LabelledPoints, fine: LabelledPoints | None, ground: 
     return out
 
 
-def _separate(trunks: list[np.ndarray], posts: Table, post_low: np.ndarray, cfg: InventoryConfig
-              ) -> tuple[list[np.ndarray], Table]:
-    """A trunk and a post closer than `post_exclusion_m` are one object, read as both (a post's
-    foot labelled trunk, a leader labelled trellis): a tree when its trunk points outnumber
-    `post_trunk_ratio` times the post's points up to the trunk band's top, else a post. Returns the trunks and posts kept (posts renumbered)."""
-    if not trunks or not len(post_low):
-        return trunks, posts
-    feet = np.array([np.median(p[:, :2], axis=0) for p in trunks])
-    d, j = cKDTree(np.column_stack([posts["x"], posts["y"]])).query(feet)
-    close = d < cfg.post_exclusion_m
-    trunk_count = np.array([len(p) for p in trunks])
-    tree_wins = close & (trunk_count > cfg.post_trunk_ratio * post_low[j])
-    keep_trunk = ~close | tree_wins
-    keep_post = ~np.isin(np.arange(len(post_low)), j[tree_wins])
-    kept = {c: v[keep_post] for c, v in posts.items()}
-    kept["post_id"] = np.arange(int(keep_post.sum()))
-    return [p for p, k in zip(trunks, keep_trunk) if k], kept
+def _column_votes(points: list[LabelledPoints], xy: np.ndarray, ground_z: float, cfg: InventoryConfig
+                  ) -> tuple[int, int]:
+    """(canopy, trellis) points within `column_radius_m` of the axis at `xy` (2,), between the
+    trunk band's top and `column_top_m` above the ground `ground_z`: above a trunk stands the
+    leader (canopy), above a post's foot the post (trellis)."""
+    canopy = trellis = 0
+    for pts in points:
+        near = np.linalg.norm(pts.xyz[:, :2] - xy, axis=1) <= cfg.column_radius_m
+        h = pts.xyz[:, 2] - ground_z
+        band = near & (h > cfg.trunk_max_height_m) & (h <= cfg.column_top_m)
+        canopy += int((pts.labels[band] == CANOPY).sum())
+        trellis += int((pts.labels[band] == TRELLIS).sum())
+    return canopy, trellis
+
+
+def _separate(trunks: list[np.ndarray], posts: Table, points: list[LabelledPoints], ground: GroundModel,
+              cfg: InventoryConfig) -> tuple[list[np.ndarray], Table]:
+    """Trunk clusters that are posts' feet (a post's foot labelled trunk) and posts that are
+    trees (a leader labelled trellis): a trunk cluster is a tree unless the column above it holds
+    more trellis than canopy points (`_column_votes`); a post closer than `post_exclusion_m` to a
+    tree is dropped, and a trunk cluster read as a post becomes one where there is none (its top:
+    the column's highest trellis point). Returns the trees' trunk points and the posts (renumbered)."""
+    post_xy = np.column_stack([posts["x"], posts["y"]])
+    keep_post = np.ones(len(post_xy), bool)
+    trees, new_posts = [], []
+    for pts in trunks:
+        xy = np.median(pts[:, :2], axis=0)
+        gz = ground.height(xy[None])[0]
+        gz = pts[:, 2].min() if not np.isfinite(gz) else gz
+        canopy, trellis = _column_votes(points, xy, gz, cfg)
+        near = np.linalg.norm(post_xy - xy, axis=1) < cfg.post_exclusion_m if len(post_xy) else np.zeros(0, bool)
+        if canopy >= trellis and (canopy > 0 or not near.any()):
+            trees.append(pts)
+            keep_post &= ~near
+        elif not near.any():
+            top = max(p.xyz[(p.labels == TRELLIS) & (np.linalg.norm(p.xyz[:, :2] - xy, axis=1) <= cfg.column_radius_m),
+                            2].max(initial=-np.inf) for p in points)
+            new_posts.append([*xy, gz, top - gz + 0.5 * points[0].spacing_m])
+    extra = np.array(new_posts).reshape(-1, 4)
+    kept = {c: np.concatenate([v[keep_post], extra[:, k]]) if c in ("x", "y", "z", "height_m") else v[keep_post]
+            for c, k, v in ((c, {"x": 0, "y": 1, "z": 2, "height_m": 3}.get(c, 0), v) for c, v in posts.items())}
+    kept["row"] = np.zeros(len(kept["x"]), np.int64)
+    kept["post_id"] = np.arange(len(kept["x"]))
+    return trees, make_table("posts", **kept)
 
 
 def trunk_centre(points: np.ndarray, viewpoints: np.ndarray, cfg: InventoryConfig) -> np.ndarray:
@@ -218,8 +250,9 @@ def build_inventory(cloud: LabelledPoints, cfg: InventoryConfig = InventoryConfi
     from (`trunk_centre`; None: the trunk points' median)."""
     viewpoints = np.zeros((0, 2)) if viewpoints is None else np.asarray(viewpoints, np.float64).reshape(-1, 2)
     ground = GroundModel(cloud.of(GROUND), cfg.ground_neighbours, cfg.ground_radius_m)
-    posts, post_low = detect_posts(cloud, fine, ground, cfg)
-    trunks, posts = _separate(_trunk_clusters(cloud, fine, ground, cfg), posts, post_low, cfg)
+    posts = detect_posts(cloud, fine, ground, cfg)
+    trunks, posts = _separate(_trunk_clusters(cloud, fine, ground, cfg), posts,
+                              [cloud] + ([fine] if fine is not None else []), ground, cfg)
     posts_xy = np.column_stack([posts["x"], posts["y"]])
     feet_xy = np.array([trunk_centre(p, viewpoints, cfg) for p in trunks]).reshape(-1, 2)
     gz = ground.height(feet_xy)

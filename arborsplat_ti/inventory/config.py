@@ -29,8 +29,10 @@ class InventoryConfig:
     post_min_top_m: float = 1.5         # the column must reach this high (trunks mislabelled trellis do not)
     post_cluster_eps_m: float = 0.2
     post_min_points: int = 5            # voxels and fine points of a post's cluster
+    post_min_spacing_m: float = 1.0     # posts stand 8-12 m apart along a row
     post_exclusion_m: float = 0.3       # a trunk and a post this close are one object: which?
-    post_trunk_ratio: float = 2.0       # a tree if its trunk points outnumber this x the post's low points
+    column_radius_m: float = 0.15       # the column above a trunk cluster that says tree or post
+    column_top_m: float = 2.5
     # Crowns: canopy and fruit voxels go to the nearest trunk within reach.
     crown_reach_m: float = 1.2
     crown_top_radius_m: float = 0.6     # the top is searched within this radius of the trunk axis
