@@ -210,3 +210,19 @@ def test_a_post_whose_foot_reads_trunk_stays_a_post():
     inv = build_inventory(LabelledPoints(cloud.xyz, cloud.labels, VOXEL, cloud.observations))
     assert len(inv["trees"]["tree_id"]) == 6 and len(inv["posts"]["post_id"]) == 4
     assert _nearest(np.column_stack([inv["posts"]["x"], inv["posts"]["y"]]), truth["posts"]).max() < 0.05
+
+
+def test_inventory_in_the_rerun_recording(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from arborsplat_ti.io.recording import RerunRecorder
+
+    cloud, _ = _orchard()
+    rec = RerunRecorder(tmp_path / "run.rrd")
+    rec.log_inventory(1_700_000_000_000_000_000, build_inventory(LabelledPoints(cloud.xyz, cloud.labels, VOXEL)))
+    rec.close()
+    res = subprocess.run([str(Path(sys.executable).with_name("rerun")), "rrd", "verify", str(tmp_path / "run.rrd")],
+                         capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr

@@ -16,6 +16,7 @@ import torch
 
 from arborsplat_ti.backend import select_backend
 from arborsplat_ti.data.formats import stamp_name
+from arborsplat_ti.data.inventory_files import read_inventory
 from arborsplat_ti.evaluation.run_metrics import HEADLINE, evaluate_run
 from arborsplat_ti.evaluation.trajectory import read_tum
 from arborsplat_ti.fusion.records import SemanticCloudPoints
@@ -86,8 +87,10 @@ def test_files_readable(full_run):
         gt_stamps, _ = read_tum(out / f"gt_{name}.tum")
         assert len(stamps) == n and np.array_equal(stamps, gt_stamps) and poses.shape == (n, 4, 4)
     report = (out / "report.md").read_text()
-    for png in ("trajectories.png", "views.png", "iou.png"):
+    for png in ("trajectories.png", "views.png", "iou.png", "inventory.png"):
         assert png in report and (out / png).stat().st_size > 1000
+    inventory = read_inventory(out / "inventory")      # written by the run, scored against ground_truth/
+    assert m["inventory_counts"]["trees"] == len(inventory["trees"]["tree_id"])
     rerun_bin = Path(sys.executable).with_name("rerun")
     res = subprocess.run([str(rerun_bin), "rrd", "verify", str(out / "run.rrd")], capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
