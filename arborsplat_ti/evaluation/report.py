@@ -9,7 +9,7 @@
   semantics are scored against, rendered semantics of the final map;
 - `iou.png`: per-class IoU bars, training views and held-out frames;
 - `inventory.png`: the inventory top-down over the semantic cloud, trees and posts numbered as in
-  inventory/trees.csv and posts.csv, fruit as dots, in the trajectories' frame.
+  inventory/trees.csv and posts.csv, fruit as dots, in the trajectories' frame widened to them.
 Pictures are written next to the report and linked from it; every file is written atomically.
 """
 from __future__ import annotations
@@ -179,8 +179,14 @@ def plot_inventory(path: Path, tables: dict, frame: tuple[float, float, float, f
                    cloud_xyz: np.ndarray | None = None, cloud_labels: np.ndarray | None = None) -> None:
     """Top-down inventory (tables of data.inventory_files) over the faded cloud: trees as green
     discs of their trunk foot labelled with their id, posts as blue squares labelled P<id>,
-    hanging fruit as orange dots; `frame`: the axes' limits (None: matplotlib's)."""
+    hanging fruit as orange dots; framed on `frame` (the route's) widened to every tree and post
+    plus a metre (None and no objects: matplotlib's limits)."""
     trees, posts, fruit = tables["trees"], tables["posts"], tables["fruit"]
+    xy = np.concatenate([np.column_stack([trees["trunk_x"], trees["trunk_y"]]), np.column_stack([posts["x"], posts["y"]])])
+    if len(xy):
+        lo, hi = xy.min(axis=0) - 1.0, xy.max(axis=0) + 1.0
+        frame = (lo[0], hi[0], lo[1], hi[1]) if frame is None else (
+            min(frame[0], lo[0]), max(frame[1], hi[0]), min(frame[2], lo[1]), max(frame[3], hi[1]))
     fig, ax = plt.subplots(figsize=(9, 7))
     if cloud_xyz is not None and len(cloud_xyz):
         xyz, lab = highest_per_cell(cloud_xyz, cloud_labels)

@@ -142,8 +142,8 @@ def _separate(trunks: list[np.ndarray], posts: Table, points: list[LabelledPoint
     """Trunk clusters that are posts' feet (a post's foot labelled trunk) and posts that are
     trees (a leader labelled trellis): a trunk cluster is a tree unless the column above it holds
     more trellis than canopy points (`_column_votes`); a post closer than `post_exclusion_m` to a
-    tree is dropped, and a trunk cluster read as a post becomes one where there is none (its top:
-    the column's highest trellis point). Returns the trees' trunk points and the posts (renumbered)."""
+    tree is dropped, and a trunk cluster read as a post becomes one where there is none within
+    `post_min_spacing_m` (its top: the column's highest trellis point). Returns the trees' trunk points and the posts (renumbered)."""
     post_xy = np.column_stack([posts["x"], posts["y"]])
     keep_post = np.ones(len(post_xy), bool)
     trees, new_posts = [], []
@@ -156,7 +156,7 @@ def _separate(trunks: list[np.ndarray], posts: Table, points: list[LabelledPoint
         if canopy >= trellis and (canopy > 0 or not near.any()):
             trees.append(pts)
             keep_post &= ~near
-        elif not near.any():
+        elif not len(post_xy) or np.linalg.norm(post_xy - xy, axis=1).min() >= cfg.post_min_spacing_m:
             top = max(p.xyz[(p.labels == TRELLIS) & (np.linalg.norm(p.xyz[:, :2] - xy, axis=1) <= cfg.column_radius_m),
                             2].max(initial=-np.inf) for p in points)
             new_posts.append([*xy, gz, top - gz + 0.5 * points[0].spacing_m])
