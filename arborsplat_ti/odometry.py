@@ -47,18 +47,19 @@ import numpy as np
 from kiss_icp.config import KISSConfig
 from kiss_icp.config.config import AdaptiveThresholdConfig, DataConfig, MappingConfig, RegistrationConfig
 from kiss_icp.preprocess import get_preprocessor
+from kiss_icp.voxelization import voxel_down_sample
 from scipy.spatial.transform import Rotation
 
 from .data.reader import LidarScan
-from .geometry import interpolate_poses, invert
+from .geometry import interpolate_poses, invert, rotation_angle
 from .registration import BACKENDS, Alignment
 
 log = logging.getLogger(__name__)
 
 AUTO = "auto"
 BAD_SCAN_POLICIES = ("predict", "raise")
+MOTION_PRIORS = ("constant_velocity", "constant_acceleration")
 AUTO_RANGE_PERCENTILE = 95.0       # max_range "auto": this percentile of the first scan's ranges
-AUTO_VOXEL_PER_RANGE = 0.01        # voxel_size "auto": max_range / 100 (KISS-ICP)
 AUTO_MIN_RANGE_M = 1.0             # min_range "auto": min(this, max_range / 10)
 _MIN_SWEEP_SPAN_S = 1e-6  # below this per-point time spread, deskewing is meaningless
 
@@ -93,10 +94,14 @@ class OdometryConfig:
     """
 
     backend: str = "kiss"               # "kiss" (KISS-ICP point-to-point) or "gicp" (VGICP, small_gicp)
-    max_range: float | str = 20.0       # points beyond [m] dropped; kiss: also its map radius and rotation weight
-    min_range: float | str = 1.0        # points nearer [m] dropped (robot body, the operator)
-    voxel_size: float | str = 0.4       # [m] gicp: scan downsampling; kiss: map voxel (ICP uses 1.5x, the map 0.5x)
+    max_range: float | str = AUTO       # points beyond [m] dropped; kiss: also its map radius and rotation weight
+    min_range: float | str = AUTO       # points nearer [m] dropped (robot body, the operator)
+    voxel_size: float | str = AUTO      # [m] gicp: scan downsampling; kiss: map voxel (ICP uses 1.5x, the map 0.5x)
+    auto_icp_points: int = 3000         # voxel_size "auto": the first scan keeps about this many ICP points
     deskew: bool = True                 # motion-compensate each sweep with its per-point times
+    motion_prior: str = "constant_velocity"  # or "constant_acceleration": initial guess and deskew motion
+    redeskew_tolerance: float | None = None  # deskew again when the registered sweep motion moves a point at
+                                        # max range this many voxels from the prior's (None: never)
     map_voxel_factor: float = 3.0       # gicp: map voxel / voxel_size
     gicp_neighbors: int = 10            # gicp: neighbours of each point's covariance
     gicp_max_distance_factor: float = 1.0  # gicp: largest match distance / map voxel
@@ -125,6 +130,10 @@ class OdometryConfig:
             raise ValueError(f"need min_range < max_range, got {self.min_range}, {self.max_range}")
         if self.fixed_threshold is not None and not self.fixed_threshold > 0:
             raise ValueError(f"fixed_threshold must be positive or None, got {self.fixed_threshold}")
+        if self.motion_prior not in MOTION_PRIORS:
+            raise ValueError(f"motion_prior must be one of {MOTION_PRIORS}, got {self.motion_prior!r}")
+        if self.redeskew_tolerance is not None and not self.redeskew_tolerance >= 0:
+            raise ValueError(f"redeskew_tolerance must be >= 0 or None, got {self.redeskew_tolerance}")
         if self.bad_scan not in BAD_SCAN_POLICIES:
             raise ValueError(f"bad_scan must be one of {BAD_SCAN_POLICIES}, got {self.bad_scan!r}")
         if self.min_points < 1:
@@ -141,12 +150,14 @@ class OdometryConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
-    def resolved(self, ranges: np.ndarray) -> "OdometryConfig":
-        """These settings with every "auto" replaced, from the ranges [m] (N,) of a first scan."""
+    def resolved(self, points: np.ndarray) -> "OdometryConfig":
+        """These settings with every "auto" replaced, from the points (N, 3) [m] of a first scan."""
+        ranges = np.linalg.norm(points, axis=1)
         max_range = (float(np.percentile(ranges, AUTO_RANGE_PERCENTILE)) if len(ranges) else 1.0) \
             if self.max_range == AUTO else float(self.max_range)
         min_range = min(AUTO_MIN_RANGE_M, 0.1 * max_range) if self.min_range == AUTO else float(self.min_range)
-        voxel = AUTO_VOXEL_PER_RANGE * max_range if self.voxel_size == AUTO else float(self.voxel_size)
+        voxel = (voxel_for_points(points[(ranges > min_range) & (ranges < max_range)], self.auto_icp_points)
+                 if self.voxel_size == AUTO else float(self.voxel_size))
         return replace(self, max_range=max_range, min_range=min_range, voxel_size=voxel)
 
     def kiss_config(self) -> KISSConfig:
@@ -161,6 +172,43 @@ class OdometryConfig:
                                                        initial_threshold=self.initial_threshold,
                                                        min_motion_th=self.min_motion_th),
         )
+
+
+def predict_motion(motions: list[tuple[np.ndarray, int]], dt_s: float, span_s: float,
+                   prior: str) -> tuple[np.ndarray, np.ndarray]:
+    """LiDAR motions (4, 4) over the next interval (`dt_s` from the last pose) and over the sweep
+    that ends with it (its last `span_s` seconds), from the last one or two intervals' motions
+    `motions` [(T_prev_next (4, 4), interval [ns])], oldest first.
+
+    "constant_velocity": the last interval's twist rate (the twist per second, se3_log / dt).
+    "constant_acceleration" (with two intervals): that rate changed at the rate between the two
+    intervals' mean twist rates, evaluated at the middle of the next interval and of the sweep."""
+    last, last_dt_ns = motions[-1]
+    rate = se3_log(last) / (last_dt_ns * 1e-9)        # (6,) twist per second, centred mid-interval
+    if prior == "constant_velocity" or len(motions) < 2:
+        return se3_exp(rate * dt_s), se3_exp(rate * span_s)
+    before, before_dt_ns = motions[-2]
+    change = (rate - se3_log(before) / (before_dt_ns * 1e-9)) / ((last_dt_ns + before_dt_ns) * 0.5e-9)
+    lead_s = last_dt_ns * 0.5e-9           # from the middle of the last interval to the last pose
+    return (se3_exp((rate + change * (lead_s + dt_s / 2)) * dt_s),
+            se3_exp((rate + change * (lead_s + dt_s - span_s / 2)) * span_s))
+
+
+def voxel_for_points(points: np.ndarray, target: int) -> float:
+    """The voxel size [m] at which `points` (N, 3) keep about `target` points in the ICP cloud
+    (KISS-ICP's, 1.5 voxels): bisection in log size between 1e-3 and 1e3 of the cloud's extent.
+    Registration time grows with those points, so this keeps it about constant across scales."""
+    if len(points) <= target:
+        return 1e-3 * max(float(np.ptp(points, axis=0).max()), 1.0) if len(points) else 1.0
+    extent = float(np.ptp(points, axis=0).max())
+    lo, hi = np.log(1e-3 * extent), np.log(extent)
+    for _ in range(14):     # to 0.1 % of the size
+        mid = 0.5 * (lo + hi)
+        if len(voxel_down_sample(points, 1.5 * float(np.exp(mid)))) > target:
+            lo = mid
+        else:
+            hi = mid
+    return float(np.exp(hi))
 
 
 @dataclass(frozen=True)
@@ -181,28 +229,36 @@ def _hat(w: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
 
 
-def se3_power(T: np.ndarray, f: float) -> np.ndarray:
-    """exp(f · log(T)) for a rigid transform T: the same screw motion, f times as far."""
-    if f == 1.0:
-        return T
+def se3_log(T: np.ndarray) -> np.ndarray:
+    """The twist (6,) = (rho, phi) [m, rad] of a rigid transform T (4, 4): T = se3_exp(log)."""
     phi = Rotation.from_matrix(T[:3, :3]).as_rotvec()
     th = float(np.linalg.norm(phi))
     K = _hat(phi)
-    if th < 1e-6:  # series expansions of V and V⁻¹
+    if th < 1e-6:  # series expansion of V⁻¹
         V_inv = np.eye(3) - K / 2 + K @ K / 12
     else:
         V_inv = np.eye(3) - K / 2 + (1 - th * np.sin(th) / (2 * (1 - np.cos(th)))) / th ** 2 * (K @ K)
-    rho = f * (V_inv @ T[:3, 3])
-    th_f, K_f = f * th, f * K
-    if abs(th_f) < 1e-6:
-        V = np.eye(3) + K_f / 2 + K_f @ K_f / 6
+    return np.concatenate([V_inv @ T[:3, 3], phi])
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    """The rigid transform (4, 4) of a twist (6,) = (rho, phi) [m, rad]."""
+    rho, phi = xi[:3], xi[3:]
+    th = float(np.linalg.norm(phi))
+    K = _hat(phi)
+    if th < 1e-6:
+        V = np.eye(3) + K / 2 + K @ K / 6
     else:
-        V = (np.eye(3) + (1 - np.cos(th_f)) / th_f ** 2 * K_f
-             + (th_f - np.sin(th_f)) / th_f ** 3 * (K_f @ K_f))
+        V = np.eye(3) + (1 - np.cos(th)) / th ** 2 * K + (th - np.sin(th)) / th ** 3 * (K @ K)
     out = np.eye(4)
-    out[:3, :3] = Rotation.from_rotvec(f * phi).as_matrix()
+    out[:3, :3] = Rotation.from_rotvec(phi).as_matrix()
     out[:3, 3] = V @ rho
     return out
+
+
+def se3_power(T: np.ndarray, f: float) -> np.ndarray:
+    """exp(f · log(T)) for a rigid transform T: the same screw motion, f times as far."""
+    return T if f == 1.0 else se3_exp(f * se3_log(T))
 
 
 class LidarOdometry:
@@ -218,11 +274,13 @@ class LidarOdometry:
         self._preprocessor = None       # KISS-ICP's deskew and range filter, once settings exist
         self._registration = None       # the backend (registration.py), once settings exist
         self._last_pose = np.eye(4)     # T_odom_lidar at the last pose stamp
-        self._last_delta = np.eye(4)    # LiDAR motion over the last interval
-        self._last_dt_ns = 0            # length of that interval (0: no motion known yet)
+        self._motions: list[tuple[np.ndarray, int]] = []  # (LiDAR motion, interval [ns]) of the last two intervals
         self._first_sweep: tuple | None = None  # (points, times, span) of the first sweep, until the second
         self.track: list[ScanPose] = []
         self.not_deskewed = 0           # scans whose per-point times have no spread (not deskewed)
+        self.skipped = 0                # bad first scans: no pose (nothing to predict from)
+        self.events: list[tuple[int, str]] = []  # (scan stamp [ns], what happened) of every scan not registered
+        self.redeskewed = 0             # scans deskewed and registered a second time (redeskew_tolerance)
 
     # ----------------------------------------------------------------------------------------
     def register_scan(self, scan: LidarScan) -> ScanPose | None:
@@ -240,8 +298,8 @@ class LidarOdometry:
             self._start(pts)
         # The instant of this pose, and the per-point times to deskew with (empty: none)
         pose_ns, span_s, timestamps = self._timing(stamp_ns, times)
-        # Constant velocity: the last motion rescaled to the new interval and to this sweep's span
-        prediction, sweep_motion = self._constant_velocity(pose_ns, span_s)
+        # Motion prior (constant velocity or acceleration): the motion over the new interval and this sweep
+        prediction, sweep_motion = self._predict(pose_ns, span_s)
         # Motion compensation and range filter (KISS-ICP's preprocessor)
         frame = self._preprocess(pts, timestamps, sweep_motion)
         # Too few points to register: keep the prediction (or raise), the map stays as it is
@@ -256,10 +314,13 @@ class LidarOdometry:
         # Second scan: the motion is known now, so deskew the first two sweeps with it and register again
         if self._first_sweep is not None and self.track:
             alignment, prepared = self._redo_start(pts, timestamps, span_s, pose_ns, alignment.pose)
+        # The sweep moved otherwise than predicted: deskew it with the registered motion, register again
+        elif self._motions and self._deskew_off(sweep_motion, alignment.pose, span_s, pose_ns):
+            alignment, prepared = self._redeskew(pts, timestamps, span_s, pose_ns, alignment.pose)
         # Ill-conditioned or failed: keep the prediction, leave the map as it is
         if self._degenerate(alignment):
-            log.warning("scan %d: degenerate registration (condition %.2g, %d inliers): pose predicted",
-                        stamp_ns, alignment.condition, alignment.inliers)
+            self._event(stamp_ns, f"degenerate registration (condition {alignment.condition:.2g}, "
+                                  f"{alignment.inliers} inliers): pose predicted")
             self._first_sweep = None
             return self._accept(stamp_ns, pose_ns, initial_guess, "predicted", len(frame), start,
                                 alignment.condition, degenerate=True)
@@ -271,7 +332,7 @@ class LidarOdometry:
         return self._accept(stamp_ns, pose_ns, alignment.pose, "registered", len(frame), start, alignment.condition)
 
     def _start(self, pts: np.ndarray) -> None:
-        self.settings = self.config.resolved(np.linalg.norm(pts, axis=1))
+        self.settings = self.config.resolved(pts)
         s = self.settings
         log.info("odometry: %s, max range %.2f m, min range %.2f m, voxel %.3f m", s.backend, s.max_range,
                  s.min_range, s.voxel_size)
@@ -332,33 +393,55 @@ class LidarOdometry:
             self.not_deskewed += 1
         return int(stamp_ns) + int(round((t_min + t_max) / 2 * 1e9)), 0.0, no_times
 
-    def _constant_velocity(self, pose_ns: int, span_s: float) -> tuple[np.ndarray, np.ndarray]:
+    def _predict(self, pose_ns: int, span_s: float) -> tuple[np.ndarray, np.ndarray]:
         if self.track and pose_ns <= self.track[-1].stamp_ns:
             raise ValueError(f"scan pose at {pose_ns} ns is not after the previous one "
                              f"({self.track[-1].stamp_ns} ns): scans must come in time order")
-        if self._last_dt_ns == 0:
+        if not self._motions:
             return np.eye(4), np.eye(4)
-        dt_ns = pose_ns - self.track[-1].stamp_ns
-        prediction = se3_power(self._last_delta, dt_ns / self._last_dt_ns)
-        sweep_motion = se3_power(self._last_delta, span_s * 1e9 / self._last_dt_ns)
-        return prediction, sweep_motion
+        return predict_motion(self._motions, (pose_ns - self.track[-1].stamp_ns) * 1e-9, span_s,
+                              self.config.motion_prior)
+
+    def _deskew_off(self, sweep_motion: np.ndarray, new_pose: np.ndarray, span_s: float, pose_ns: int) -> bool:
+        """Whether the sweep motion the registration implies moves a point at max range more than
+        `redeskew_tolerance` voxels away from where the predicted one put it."""
+        tolerance = self.settings.redeskew_tolerance
+        if tolerance is None or span_s == 0.0:
+            return False
+        registered = se3_power(invert(self._last_pose) @ new_pose, span_s * 1e9 / (pose_ns - self.track[-1].stamp_ns))
+        off = invert(sweep_motion) @ registered
+        shift_m = np.linalg.norm(off[:3, 3]) + rotation_angle(off[:3, :3]) * self.settings.max_range
+        return shift_m > tolerance * self.settings.voxel_size
+
+    def _redeskew(self, pts, timestamps, span_s, pose_ns, new_pose) -> tuple[Alignment, object]:
+        """Deskew the sweep again with the motion from the last pose to its registered pose and
+        register it again from there (the adaptive threshold learns from the first pass only)."""
+        sweep = se3_power(invert(self._last_pose) @ new_pose, span_s * 1e9 / (pose_ns - self.track[-1].stamp_ns))
+        prepared = self._registration.prepare(self._preprocess(pts, timestamps, sweep))
+        self.redeskewed += 1
+        return self._registration.align(prepared, new_pose, refine=True), prepared
 
     def _bad_scan(self, stamp_ns, pose_ns, prediction, n_points, start) -> ScanPose | None:
-        why = f"scan {stamp_ns}: {n_points} usable points (min_points={self.config.min_points})"
+        why = f"{n_points} usable points (min_points={self.config.min_points})"
         if self.config.bad_scan == "raise":
-            raise ValueError(why)
+            raise ValueError(f"scan {stamp_ns}: {why}")
         if not self.track:
-            log.warning("%s: skipped (no earlier pose to predict from)", why)
+            self.skipped += 1
+            self._event(stamp_ns, f"{why}: skipped (no earlier pose to predict from)")
             return None
-        log.warning("%s: pose predicted at constant velocity", why)
+        self._event(stamp_ns, f"{why}: pose predicted")
         self._first_sweep = None  # a predicted second pose gives no motion to redo the start with
         return self._accept(stamp_ns, pose_ns, self._last_pose @ prediction, "predicted", n_points, start)
+
+    def _event(self, stamp_ns: int, what: str) -> None:
+        """A scan that was not registered, and what was done with it: logged and kept in `events`."""
+        log.warning("scan %d: %s", stamp_ns, what)
+        self.events.append((int(stamp_ns), what))
 
     def _accept(self, stamp_ns, pose_ns, new_pose, status, n_points, start, condition=float("nan"),
                 degenerate=False) -> ScanPose:
         if self.track:
-            self._last_delta = invert(self._last_pose) @ new_pose
-            self._last_dt_ns = pose_ns - self.track[-1].stamp_ns
+            self._motions = [*self._motions[-1:], (invert(self._last_pose) @ new_pose, pose_ns - self.track[-1].stamp_ns)]
         self._last_pose = new_pose
         T_world_robot = self._T_robot_lidar @ new_pose @ self._T_lidar_robot
         pose = ScanPose(int(stamp_ns), int(pose_ns), T_world_robot, status, int(n_points),
@@ -369,7 +452,9 @@ class LidarOdometry:
     # ----------------------------------------------------------------------------------------
     def summary(self) -> dict:
         """What the run reports of this traversal's odometry (metrics.json): the settings in use,
-        scans registered, predicted (of them: degenerate, i.e. ill-conditioned or too few matches),
+        scans registered, predicted (pose kept from the motion prior; of them degenerate, i.e.
+        ill-conditioned or too few matches, the others too few points), skipped (bad first scans),
+        deskewed twice,
         the smallest condition number, and the mean time per scan [ms]."""
         s = self.settings
         conditions = [p.condition for p in self.track if np.isfinite(p.condition)]
@@ -382,7 +467,9 @@ class LidarOdometry:
             "registered": sum(p.status == "registered" for p in self.track),
             "predicted": sum(p.status == "predicted" for p in self.track),
             "degenerate": sum(p.degenerate for p in self.track),
+            "skipped": self.skipped,
             "not_deskewed": self.not_deskewed,
+            "redeskewed": self.redeskewed,
             "min_condition": min(conditions) if conditions else None,
             "ms_per_scan": 1e3 * float(np.mean([p.seconds for p in self.track])) if self.track else None,
         }

@@ -17,8 +17,8 @@ the odometry frame, starting from a guess T_odom_lidar (4, 4), and keep that map
   normals (small_gicp, `gicp_neighbors` neighbours): how well the scan's surfaces pin each motion
   (as in Zhang et al. 2016, "On degeneracy of optimization-based state estimation problems").
 
-`prepare(frame)` builds a backend's representation of a sweep once; `align(prepared, guess)`
-returns an `Alignment`; `insert(prepared, T_odom_lidar)` adds the sweep to the map; `clear()`
+`prepare(frame)` builds a backend's representation of a sweep once; `align(prepared, guess, refine)`
+returns an `Alignment` (refine: a second pass from an earlier estimate of the same scan); `insert(prepared, T_odom_lidar)` adds the sweep to the map; `clear()`
 empties the map.
 """
 from __future__ import annotations
@@ -87,7 +87,7 @@ class GicpRegistration:
                                                 num_neighbors=self._neighbors, num_threads=self._threads)
         return cloud
 
-    def align(self, cloud: small_gicp.PointCloud, guess: np.ndarray) -> Alignment:
+    def align(self, cloud: small_gicp.PointCloud, guess: np.ndarray, refine: bool = False) -> Alignment:
         if self._map.size() == 0:
             return Alignment(guess, float("nan"), cloud.size())
         result = small_gicp.align(self._map, cloud, guess, max_correspondence_distance=self._max_distance,
@@ -120,14 +120,16 @@ class KissRegistration:
         fine = voxel_down_sample(frame, self._voxel * 0.5)
         return fine, voxel_down_sample(fine, self._voxel * 1.5)
 
-    def align(self, clouds: tuple[np.ndarray, np.ndarray], guess: np.ndarray) -> Alignment:
+    def align(self, clouds: tuple[np.ndarray, np.ndarray], guess: np.ndarray, refine: bool = False) -> Alignment:
+        """refine: a second pass from an earlier estimate, whose deviation the threshold does not learn."""
         if self._map.empty():
             return Alignment(guess, float("nan"), len(clouds[1]))
         sigma = self._threshold.get_threshold()
         pose = self._registration.align_points_to_map(points=clouds[1], voxel_map=self._map, initial_guess=guess,
                                                       max_correspondance_distance=3 * sigma, kernel=sigma)
         # The deviation from the guess feeds the adaptive threshold
-        self._threshold.update_model_deviation(invert(guess) @ pose)
+        if not refine:
+            self._threshold.update_model_deviation(invert(guess) @ pose)
         return Alignment(pose, self._condition(clouds[1]), len(clouds[1]))
 
     def _condition(self, points: np.ndarray) -> float:

@@ -11,11 +11,13 @@ import math
 import numpy as np
 import pytest
 from scipy.linalg import expm, logm
+from kiss_icp.voxelization import voxel_down_sample
 from scipy.spatial.transform import Rotation
 
 from arborsplat_ti.geometry import invert, rotation_angle
 from arborsplat_ti.keyframes import KeyframeSelector
-from arborsplat_ti.odometry import LidarOdometry, OdometryConfig, se3_power
+from arborsplat_ti.odometry import (LidarOdometry, OdometryConfig, predict_motion, se3_exp, se3_log, se3_power,
+                                    voxel_for_points)
 
 PERIOD_S = 0.1
 START_NS = 1_700_000_000_000_000_000
@@ -49,14 +51,16 @@ T_ROBOT_LIDAR[:3, :3] = Rotation.from_euler("xyz", [2, -8, 90], degrees=True).as
 T_ROBOT_LIDAR[:3, 3] = [0.4, 0.1, 1.2]
 
 
-def synthetic_sweeps(n: int, seed: int = 0):
-    """(stamp_ns, points in the LiDAR frame at their own time, per-point t) for n sweeps."""
+def synthetic_sweeps(n: int, seed: int = 0, pose=None):
+    """(stamp_ns, points in the LiDAR frame at their own time, per-point t) for n sweeps along
+    `pose` (t [s] -> T_world_robot; default robot_pose)."""
+    pose = pose or robot_pose
     rng = np.random.default_rng(seed)
     world = synthetic_scene(rng)
     out = []
     for k in range(n):
         t0 = k * PERIOD_S
-        T0 = robot_pose(t0) @ T_ROBOT_LIDAR
+        T0 = pose(t0) @ T_ROBOT_LIDAR
         local = (world - T0[:3, 3]) @ T0[:3, :3]
         r = np.linalg.norm(local, axis=1)
         sel = (r > 1.0) & (r < 30.0) & (rng.random(len(world)) < 0.5)
@@ -64,15 +68,15 @@ def synthetic_sweeps(n: int, seed: int = 0):
         az = np.mod(np.arctan2(local[sel, 1], local[sel, 0]), 2 * np.pi)
         bins = np.minimum((az / (2 * np.pi) * 256).astype(int), 255)
         t_bin = (np.arange(256) + 0.5) / 256 * PERIOD_S
-        T = np.array([robot_pose(t0 + tb) @ T_ROBOT_LIDAR for tb in t_bin])[bins]  # (N, 4, 4)
+        T = np.array([pose(t0 + tb) @ T_ROBOT_LIDAR for tb in t_bin])[bins]  # (N, 4, 4)
         pts = np.einsum("nji,nj->ni", T[:, :3, :3], world[sel] - T[:, :3, 3])  # R^T (p - o)
         out.append((START_NS + int(round(t0 * 1e9)), pts.astype(np.float32), t_bin[bins].astype(np.float32)))
     return out
 
 
-def gt_relative(stamps_ns) -> np.ndarray:
+def gt_relative(stamps_ns, pose=None) -> np.ndarray:
     """Ground truth at the stamps, in the estimate's world: the robot frame at the first pose."""
-    T = np.array([robot_pose((s - START_NS) / 1e9) for s in stamps_ns])
+    T = np.array([(pose or robot_pose)((s - START_NS) / 1e9) for s in stamps_ns])
     return invert(T[0]) @ T
 
 
@@ -149,7 +153,8 @@ def test_empty_scan_keeps_constant_velocity_and_tracking_continues(sweeps, caplo
     with caplog.at_level(logging.WARNING):
         odo = run(sweeps, edit=lambda k, p, t: (p[:0], t[:0]) if k == 10 else (p, t))
     assert odo.track[10].status == "predicted" and odo.track[10].n_points == 0
-    assert "pose predicted at constant velocity" in caplog.text
+    assert "0 usable points (min_points=100): pose predicted" in caplog.text
+    assert odo.events == [(sweeps[10][0], "0 usable points (min_points=100): pose predicted")]
     assert len(odo.track) == len(sweeps)
     gt = gt_relative(odo.stamps_ns)
     err = np.linalg.norm(odo.T_world_robot[:, :3, 3] - gt[:, :3, 3], axis=1)
@@ -193,6 +198,7 @@ def test_empty_first_scan_is_skipped_and_the_next_one_anchors_the_world(sweeps, 
     with caplog.at_level(logging.WARNING):
         odo = run(sweeps[:5], edit=lambda k, p, t: (p[:0], t[:0]) if k == 0 else (p, t))
     assert "no earlier pose to predict from" in caplog.text
+    assert odo.summary()["skipped"] == 1 and odo.events[0][0] == sweeps[0][0]
     assert len(odo.track) == 4 and odo.track[0].scan_stamp_ns == sweeps[1][0]
     np.testing.assert_allclose(odo.T_world_robot[0], np.eye(4), atol=1e-12)
 
@@ -210,32 +216,86 @@ def test_scans_without_time_spread_are_registered_without_deskewing(sweeps, capl
 # --------------------------------------------------------------------------------------------
 # Settings from the data, backends, degeneracy
 # --------------------------------------------------------------------------------------------
-AUTO = dict(max_range="auto", min_range="auto", voxel_size="auto")   # opt-in: the defaults are orchard values
-
-
 def test_auto_settings_follow_the_first_scan_and_explicit_values_win(sweeps):
-    odo = run(sweeps[:3], OdometryConfig(**AUTO))
-    r = np.linalg.norm(sweeps[0][1].astype(np.float64), axis=1)
-    assert odo.settings.max_range == pytest.approx(np.percentile(r, 95))
-    assert odo.settings.voxel_size == pytest.approx(odo.settings.max_range / 100)
-    assert odo.settings.min_range == 1.0
+    odo = run(sweeps[:3])                             # every range and voxel setting "auto" by default
+    pts = sweeps[0][1].astype(np.float64)
+    r = np.linalg.norm(pts, axis=1)
+    s = odo.settings
+    assert s.max_range == pytest.approx(np.percentile(r, 95)) and s.min_range == 1.0
+    # the voxel leaves about auto_icp_points points of the range-filtered first scan in the ICP cloud
+    icp = len(voxel_down_sample(pts[(r > 1.0) & (r < s.max_range)], 1.5 * s.voxel_size))
+    assert abs(icp - s.auto_icp_points) < 0.03 * s.auto_icp_points
     # the same scene at room scale (a tenth): range, voxel and min range scale with it
-    small = run([(s, p * 0.1, t) for s, p, t in sweeps[:3]], OdometryConfig(**AUTO))
-    assert small.settings.max_range == pytest.approx(0.1 * odo.settings.max_range, rel=1e-6)
+    small = run([(st, p * 0.1, t) for st, p, t in sweeps[:3]])
+    assert small.settings.max_range == pytest.approx(0.1 * s.max_range, rel=1e-6)
+    assert small.settings.voxel_size == pytest.approx(0.1 * s.voxel_size, rel=2e-3)
     assert small.settings.min_range == pytest.approx(0.1 * small.settings.max_range)
     fixed = run(sweeps[:3], OdometryConfig(max_range=20.0, voxel_size=0.4))
     assert (fixed.settings.max_range, fixed.settings.voxel_size, fixed.config.max_range) == (20.0, 0.4, 20.0)
     summary = odo.summary()
-    assert summary["max_range_m"] == odo.settings.max_range and summary["scans"] == 3
+    assert summary["max_range_m"] == s.max_range and summary["voxel_size_m"] == s.voxel_size
+    assert summary["scans"] == 3
     with pytest.raises(ValueError, match="max_range"):
         OdometryConfig(max_range="far")
     with pytest.raises(ValueError, match="backend"):
         OdometryConfig(backend="ndt")
+    with pytest.raises(ValueError, match="motion_prior"):
+        OdometryConfig(motion_prior="imu")
 
 
+def test_voxel_for_points_finds_the_spacing_of_a_grid():
+    """A 100 x 100 grid of 1 cm spacing keeps 2500 points at 2 cm cells: ICP voxel 1.5 x 1.33 cm."""
+    g = np.stack(np.meshgrid(np.arange(100), np.arange(100)), -1).reshape(-1, 2) * 0.01 + 0.005
+    grid = np.c_[g, np.zeros(len(g))]
+    v = voxel_for_points(grid, 2500)
+    assert len(voxel_down_sample(grid, 1.5 * v)) <= 2500 < len(voxel_down_sample(grid, 1.5 * v * 0.99))
+    assert 0.0125 < v <= 0.0134
+
+
+def _twist_motion(xi_per_s: np.ndarray, dt_s: float) -> tuple[np.ndarray, int]:
+    return se3_exp(np.asarray(xi_per_s) * dt_s), int(round(dt_s * 1e9))
+
+
+def test_constant_acceleration_extrapolates_a_steadily_changing_twist():
+    """Twist rates 1.0, 1.2 (per s, mean over each 0.1 s interval): the next interval's mean rate
+    is 1.4 at constant acceleration, 1.2 at constant velocity; the sweep (its last 0.05 s) 1.45."""
+    unit = np.array([1.0, 0.1, 0.0, 0.0, 0.0, 0.3])
+    motions = [_twist_motion(1.0 * unit, 0.1), _twist_motion(1.2 * unit, 0.1)]
+    nxt, sweep = predict_motion(motions, 0.1, 0.05, "constant_acceleration")
+    np.testing.assert_allclose(se3_log(nxt), 1.4 * unit * 0.1, atol=1e-12)
+    np.testing.assert_allclose(se3_log(sweep), 1.45 * unit * 0.05, atol=1e-12)
+    cv, cv_sweep = predict_motion(motions, 0.1, 0.05, "constant_velocity")
+    np.testing.assert_allclose(se3_log(cv), 1.2 * unit * 0.1, atol=1e-12)
+    np.testing.assert_allclose(se3_log(cv_sweep), 1.2 * unit * 0.05, atol=1e-12)
+    # one interval known: constant velocity either way; an irregular interval rescales
+    only, _ = predict_motion(motions[-1:], 0.15, 0.1, "constant_acceleration")
+    np.testing.assert_allclose(se3_log(only), 1.2 * unit * 0.15, atol=1e-12)
+
+
+def wobbling_pose(t: float) -> np.ndarray:
+    """Ground truth with a yaw wobble of ±15 deg/s at 1 Hz on top of the curve (robot_pose)."""
+    T = robot_pose(t)
+    wobble = np.eye(4)
+    wobble[:3, :3] = Rotation.from_euler("z", 0.2618 / (2 * np.pi) * (1 - np.cos(2 * np.pi * t))).as_matrix()
+    return T @ wobble
+
+
+def test_deskewing_again_with_the_registered_motion_follows_a_wobble():
+    """Constant velocity mis-deskews a sweep whose yaw rate changed since the last interval;
+    deskewing it again with the motion its registration found (redeskew_tolerance) halves the error."""
+    wobbly = synthetic_sweeps(14, seed=2, pose=wobbling_pose)
+
+    def error(config):
+        odo = run(wobbly, config)
+        gt = gt_relative(odo.stamps_ns, wobbling_pose)
+        return np.linalg.norm(odo.T_world_robot[:, :3, 3] - gt[:, :3, 3], axis=1).max(), odo.summary()
+    once, once_summary = error(OdometryConfig(redeskew_tolerance=None))
+    twice, summary = error(OdometryConfig(redeskew_tolerance=0.25))
+    assert once_summary["redeskewed"] == 0 and summary["redeskewed"] > 0
+    assert twice < 0.5 * once, (twice, once)
 @pytest.mark.parametrize("backend, tolerance", [("kiss", 0.01), ("gicp", 0.05)])
 def test_both_backends_track_the_curve_and_report_a_condition(sweeps, backend, tolerance):
-    odo = run(sweeps[:12], OdometryConfig(backend=backend, **AUTO))   # the small test scene wants small voxels
+    odo = run(sweeps[:12], OdometryConfig(backend=backend, voxel_size=0.3))   # the sparse test scene wants small voxels
     gt = gt_relative(odo.stamps_ns)
     assert np.linalg.norm(odo.T_world_robot[:, :3, 3] - gt[:, :3, 3], axis=1).max() < tolerance
     conditions = np.array([p.condition for p in odo.track[1:]])
@@ -436,5 +496,5 @@ def test_bad_scans_on_disk_are_survived(tracked, tmp_path, caplog):
     status = [s.status for s in tr.scans]
     assert len(status) == 18 and status[6] == "predicted" and status.count("predicted") == 1
     assert tr.scans[10].status == "registered" and tr.scans[10].n_points > 1000  # NaN rows dropped
-    assert "pose predicted at constant velocity" in caplog.text
+    assert "usable points (min_points=100): pose predicted" in caplog.text
     assert tr.ate.n >= 2 and tr.ate.rmse < 0.03

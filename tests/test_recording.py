@@ -28,6 +28,7 @@ def _log_run(rec, n=3):
         rec.log_gaussians(t, rng.normal(size=(50, 3)).astype(np.float32), rng.integers(0, 255, (50, 3), dtype=np.uint8))
         rec.log_cloud(t, rng.normal(size=(20, 3)).astype(np.float32), rng.integers(0, 6, 20).astype(np.uint8))
         rec.log_scalars(t, {"psnr_db": 20.0 + k, "n_gaussians": 50.0})
+    rec.log_warning(t, "odometry/train", f"scan {t}: degenerate registration: pose predicted")
     rec.close()
 
 
@@ -48,6 +49,8 @@ def test_mcap_reads_back(tmp_path):
     assert schemas["/train/image"] == "foxglove.CompressedImage"
     assert len(topics["/train/keyframe"]) == 3 and topics["/train/keyframe"][2]["index"] == 2
     assert topics["/metrics"][1]["values"]["psnr_db"] == 21.0
+    assert schemas["/warnings/odometry/train"] == "foxglove.Log"
+    assert topics["/warnings/odometry/train"][0]["message"].endswith("degenerate registration: pose predicted")
     cloud = topics["/map/semantic_cloud"][0]
     raw = base64.b64decode(cloud["data"])
     assert len(raw) == cloud["point_stride"] * 20
@@ -66,5 +69,6 @@ def test_rerun_recording_verifies(tmp_path):
     assert out.returncode == 0, out.stderr
     printed = subprocess.run([rerun, "rrd", "print", str(path)], capture_output=True, text=True)
     assert printed.returncode == 0, printed.stderr
-    for entity in ("world/lidar/scan", "world/train/camera/image", "world/semantic_cloud", "metrics/psnr_db"):
+    for entity in ("world/lidar/scan", "world/train/camera/image", "world/semantic_cloud", "metrics/psnr_db",
+                   "warnings/odometry/train"):
         assert entity in printed.stdout, entity

@@ -2,7 +2,8 @@
 
 Both sinks receive the same stream through one `Recorder` interface, so the pipeline logs each
 event once: LiDAR scans, keyframes (pose, camera, image, render, labels), the trajectory, Gaussian
-centres, the semantic cloud, and scalar metrics over time. Times are sensor stamps (ns).
+centres, the semantic cloud, scalar metrics over time, and warnings (scans the odometry did not
+register, and what it did with them). Times are sensor stamps (ns).
 World is z-up; camera poses are `T_world_cam` with OpenCV axes.
 """
 from __future__ import annotations
@@ -44,6 +45,9 @@ class Recorder:
     def log_scalars(self, stamp_ns: int, values: dict[str, float]) -> None:
         """Scalar metrics at a time."""
 
+    def log_warning(self, stamp_ns: int, source: str, text: str) -> None:
+        """A warning of `source` (e.g. "odometry/train": a scan not registered and what was done)."""
+
     def close(self) -> None:
         """Finish the file(s)."""
 
@@ -81,6 +85,10 @@ class MultiRecorder(Recorder):
     def log_scalars(self, *args, **kwargs):
         for s in self.sinks:
             s.log_scalars(*args, **kwargs)
+
+    def log_warning(self, *args, **kwargs):
+        for s in self.sinks:
+            s.log_warning(*args, **kwargs)
 
     def close(self):
         for s in self.sinks:
@@ -156,6 +164,10 @@ class RerunRecorder(Recorder):
         for name, value in values.items():
             self.rec.log(f"metrics/{name}", self.rr.Scalars(float(value)))
 
+    def log_warning(self, stamp_ns, source, text):
+        self._time(stamp_ns)
+        self.rec.log(f"warnings/{source}", self.rr.TextLog(text, level=self.rr.TextLogLevel.WARN))
+
     def close(self):
         self.rec.flush()
         self.rec.disconnect()
@@ -188,11 +200,16 @@ SCHEMAS = {
         "type": "object", "title": "arborsplat.KeyframeEvent",
         "properties": {"timestamp": _TIME, "traversal": {"type": "string"}, "index": {"type": "integer"},
                        "pose": _POSE}},
+    "foxglove.Log": {
+        "type": "object", "title": "foxglove.Log",
+        "properties": {"timestamp": _TIME, "level": {"type": "integer"}, "message": {"type": "string"},
+                       "name": {"type": "string"}, "file": {"type": "string"}, "line": {"type": "integer"}}},
     "arborsplat.Metrics": {
         "type": "object", "title": "arborsplat.Metrics",
         "properties": {"timestamp": _TIME, "values": {"type": "object", "additionalProperties": {"type": "number"}}}},
 }
 _FLOAT32, _UINT8 = 7, 1  # foxglove.NumericType
+_WARNING = 3             # foxglove.LogLevel
 
 
 def _stamp(stamp_ns: int) -> dict:
@@ -296,6 +313,10 @@ class McapRecorder(Recorder):
     def log_scalars(self, stamp_ns, values):
         self._write("/metrics", "arborsplat.Metrics", stamp_ns, {
             "timestamp": _stamp(stamp_ns), "values": {k: float(v) for k, v in values.items()}})
+
+    def log_warning(self, stamp_ns, source, text):
+        self._write(f"/warnings/{source}", "foxglove.Log", stamp_ns, {
+            "timestamp": _stamp(stamp_ns), "level": _WARNING, "message": text, "name": source, "file": "", "line": 0})
 
     def close(self):
         self.writer.finish()

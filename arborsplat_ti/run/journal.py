@@ -147,6 +147,9 @@ class RunJournal:
         }
         timing["realtime_factor"] = round(timing["sensor_s"] / timing["wall_s"], 4)
         self.timings[trav.name] = timing
+        if source.odometry is not None:   # scans not registered (degenerate, too few points) and what was done
+            for stamp_ns, what in source.odometry.events:
+                self.recorder.log_warning(stamp_ns, f"odometry/{trav.name}", f"scan {stamp_ns}: {what}")
 
     def write_tracks(self) -> None:
         for name, tr in self.tracks.items():
