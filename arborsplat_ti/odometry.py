@@ -5,28 +5,39 @@ deskew, range filter, register against the local map, update the map), with one 
 registrations behind it (registration.py, `OdometryConfig.backend`): KISS-ICP's point-to-point
 ICP (the default) or scan-to-map VGICP (small_gicp). What differs from KISS-ICP:
 
-- Settings from the data. With `max_range`, `min_range` and `voxel_size` at "auto" (opt-in: the
-  defaults are the orchard values, see OdometryConfig) the first usable scan sets them: max range the 95th percentile of its ranges, voxel max range /
-  100 (KISS-ICP's rule), min range min(1 m, max range / 10); so a room (0.5-4 m), an orchard row
-  (~25 m) and an open field or street (~60 m) need no `--set`. A number wins over "auto";
-  `settings` holds the values in use (from the first usable scan on).
-- Time. Each sweep is deskewed at constant velocity with its per-point times to the latest of
-  them, so the pose returned is the LiDAR pose at `scan stamp + max(t)` (our scan stamp is the
-  sweep start, `t` the seconds from it). That instant is the stamp of each pose in the track, and
-  camera poses are interpolated between these stamps. Without deskewing (or per-point times) the
-  scan is treated as taken at one instant, the middle of its sweep.
-- Irregular intervals. The constant-velocity model (initial guess and deskew motion) is the last
-  motion rescaled on SE(3) to the new interval and to the sweep's time span.
+- Settings from the data. `max_range`, `min_range` and `voxel_size` are "auto" by default: the
+  first usable scan sets them. Max range: the 95th percentile of its ranges; min range: min(1 m,
+  max range / 10); voxel: the size at which that scan, range-filtered, keeps `auto_icp_points`
+  points in the ICP cloud (`voxel_for_points`). The point count, not KISS-ICP's max range / 100,
+  because registration time grows with it: a room (0.5-5 m) gets 0.11 m voxels, an orchard row
+  (27 m) 0.48 m, a street (35 m) ~0.7 m, each at the orchard's cost per scan. A number wins over
+  "auto"; `settings` holds the values in use (from the first usable scan on).
+- Time. Each sweep is deskewed with its per-point times to the latest of them, so the pose
+  returned is the LiDAR pose at `scan stamp + max(t)` (our scan stamp is the sweep start, `t`
+  the seconds from it). That instant is the stamp of each pose in the track, and camera poses
+  are interpolated between these stamps. Without deskewing (or per-point times) the scan is
+  treated as taken at one instant, the middle of its sweep.
+- Motion prior and deskewing again. The prediction (initial guess and deskew motion) is the last
+  interval's twist rate (constant velocity), rescaled on SE(3) to the new interval and to the
+  sweep's span; "constant_acceleration" (`motion_prior`) extrapolates the change between the
+  last two intervals. When the registered motion over the sweep differs from the predicted one
+  by more than `redeskew_tolerance` voxels at max range, the sweep is deskewed again with the
+  registered motion and registered again from its first estimate (counted: `redeskewed`): a
+  robot whose yaw rate swings (the generator's lateral wobble: ±25 deg/s at 2.5 m/s) smears
+  sweeps deskewed with the last interval's motion by a degree, which constant velocity carries
+  from scan to scan.
 - Start-up. KISS-ICP deskews the first two sweeps with no motion and guesses identity for the
   second, so a robot that is already driving smears its first sweeps into the map. Once the
   second scan gives the motion, both sweeps are deskewed with it, the map is rebuilt and the
   second scan registered again (in the synthetic test scene, a curve at 1.5 m/s: 19 cm of
   error without, 2 mm with).
-- Bad scans. Non-finite points are dropped (logged). A scan keeps the constant-velocity
-  prediction as its pose, marked "predicted", and leaves the map as it is, when it has fewer than
-  `min_points` usable points (or raises, `bad_scan="raise"`), or when its registration is
-  degenerate: fewer than `min_points` of its points matched to the map, or its normal equations
-  ill-conditioned (condition number under `min_condition`). `summary()` counts them per traversal.
+- Bad scans. Non-finite points are dropped (logged). A scan keeps the prior's prediction as its
+  pose, marked "predicted", and leaves the map as it is, when it has fewer than `min_points`
+  usable points (or raises, `bad_scan="raise"`), or when its registration is degenerate: fewer
+  than `min_points` of its points matched to the map, or its normal equations ill-conditioned
+  (condition number under `min_condition`); a bad first scan is skipped (no pose). `summary()`
+  counts them per traversal, and `events` holds each with what was done (the run logs them to
+  the recording as warnings).
   A timestamp spread of zero disables deskewing for that scan (KISS-ICP divides by it); such
   scans are reported in one line per traversal and counted (`not_deskewed`).
 
@@ -68,12 +79,15 @@ _MIN_SWEEP_SPAN_S = 1e-6  # below this per-point time spread, deskewing is meani
 class OdometryConfig:
     """Odometry settings; "auto" (max_range, min_range, voxel_size) is set from the first scan.
 
-    The range and voxel defaults are the orchard values (20 m, 1 m, 0.4 m). "auto" (max range =
-    95th percentile of the first scan's ranges, voxel = max range / 100, min range = min(1 m,
-    max range / 10)) is what a recording of another scale needs (a room: voxel 0.05 m, 16 mm
-    ATE on the bench's room; a street), but on the bench's pear_harvesting it chose 0.27 m
-    voxels and 27 m range: 2.6 / 2.5 cm ATE (train / val) against 2.0 / 2.8 cm, at about twice
-    the time per scan, so it is not yet the default (issue #14 is open on it).
+    Range and voxel "auto" (module docstring). auto_icp_points 3000 is what the tuned orchards
+    kept at the earlier fixed 20 m / 0.4 m (2500-3200 ICP points); on the bench's tuned
+    pear_harvesting it chose 27 m / 0.48 m: 2.0 / 2.4 cm ATE (train / val) against 2.0 / 2.8 cm,
+    on the room 5.3 m / 0.11 m: 1.8 cm against 4.0 cm at 0.4 m.
+
+    redeskew_tolerance 0.5 voxel (the one value tried; tuned on fast_2mps: 4.5 / 5.8 cm -> 1.9 /
+    3.0 cm; held-out street at 20 m / 0.4 m: 11.0 -> 5.5 cm). motion_prior "constant_velocity":
+    constant acceleration diverged on fast_2mps and the street (its guess errors feed back through
+    the deskewing twice as strongly).
 
     Chosen on the odometry bench (arborsplat_ti/bench/odometry.py: tuned on some simulated
     orchards and a room, checked on held-out orchards and a street).
@@ -100,7 +114,7 @@ class OdometryConfig:
     auto_icp_points: int = 3000         # voxel_size "auto": the first scan keeps about this many ICP points
     deskew: bool = True                 # motion-compensate each sweep with its per-point times
     motion_prior: str = "constant_velocity"  # or "constant_acceleration": initial guess and deskew motion
-    redeskew_tolerance: float | None = None  # deskew again when the registered sweep motion moves a point at
+    redeskew_tolerance: float | None = 0.5  # deskew again when the registered sweep motion moves a point at
                                         # max range this many voxels from the prior's (None: never)
     map_voxel_factor: float = 3.0       # gicp: map voxel / voxel_size
     gicp_neighbors: int = 10            # gicp: neighbours of each point's covariance

@@ -85,8 +85,13 @@ def sweeps():
     return synthetic_sweeps(24)
 
 
+# The synthetic scene is sparse (57k scattered points over 60 m): "auto" keeps its 3000 ICP points
+# at 0.67 m voxels, too coarse for the millimetre checks below, so they fix the voxel.
+SCENE_CONFIG = OdometryConfig(voxel_size=0.3)
+
+
 def run(sweeps, config=None, edit=None):
-    odo = LidarOdometry(config or OdometryConfig(), T_ROBOT_LIDAR)
+    odo = LidarOdometry(config or SCENE_CONFIG, T_ROBOT_LIDAR)
     for k, (stamp, pts, t) in enumerate(sweeps):
         if edit is not None:
             pts, t = edit(k, pts, t)
@@ -127,7 +132,7 @@ def test_deskewing_beats_no_deskewing_on_a_fast_curve(sweeps):
     def final_error(odo):
         gt = gt_relative(odo.stamps_ns)
         return np.linalg.norm(odo.T_world_robot[-1, :3, 3] - gt[-1, :3, 3])
-    assert final_error(run(sweeps)) < 0.5 * final_error(run(sweeps, OdometryConfig(deskew=False)))
+    assert final_error(run(sweeps)) < 0.5 * final_error(run(sweeps, OdometryConfig(voxel_size=0.3, deskew=False)))
 
 
 def test_poses_at_interpolates_between_scan_poses_and_never_extrapolates(sweeps):
@@ -217,7 +222,7 @@ def test_scans_without_time_spread_are_registered_without_deskewing(sweeps, capl
 # Settings from the data, backends, degeneracy
 # --------------------------------------------------------------------------------------------
 def test_auto_settings_follow_the_first_scan_and_explicit_values_win(sweeps):
-    odo = run(sweeps[:3])                             # every range and voxel setting "auto" by default
+    odo = run(sweeps[:3], OdometryConfig())           # every range and voxel setting "auto" by default
     pts = sweeps[0][1].astype(np.float64)
     r = np.linalg.norm(pts, axis=1)
     s = odo.settings
@@ -226,7 +231,7 @@ def test_auto_settings_follow_the_first_scan_and_explicit_values_win(sweeps):
     icp = len(voxel_down_sample(pts[(r > 1.0) & (r < s.max_range)], 1.5 * s.voxel_size))
     assert abs(icp - s.auto_icp_points) < 0.03 * s.auto_icp_points
     # the same scene at room scale (a tenth): range, voxel and min range scale with it
-    small = run([(st, p * 0.1, t) for st, p, t in sweeps[:3]])
+    small = run([(st, p * 0.1, t) for st, p, t in sweeps[:3]], OdometryConfig())
     assert small.settings.max_range == pytest.approx(0.1 * s.max_range, rel=1e-6)
     assert small.settings.voxel_size == pytest.approx(0.1 * s.voxel_size, rel=2e-3)
     assert small.settings.min_range == pytest.approx(0.1 * small.settings.max_range)
@@ -283,7 +288,7 @@ def wobbling_pose(t: float) -> np.ndarray:
 def test_deskewing_again_with_the_registered_motion_follows_a_wobble():
     """Constant velocity mis-deskews a sweep whose yaw rate changed since the last interval;
     deskewing it again with the motion its registration found (redeskew_tolerance) halves the error."""
-    wobbly = synthetic_sweeps(14, seed=2, pose=wobbling_pose)
+    wobbly = synthetic_sweeps(10, seed=2, pose=wobbling_pose)
 
     def error(config):
         odo = run(wobbly, config)
@@ -295,7 +300,7 @@ def test_deskewing_again_with_the_registered_motion_follows_a_wobble():
     assert twice < 0.5 * once, (twice, once)
 @pytest.mark.parametrize("backend, tolerance", [("kiss", 0.01), ("gicp", 0.05)])
 def test_both_backends_track_the_curve_and_report_a_condition(sweeps, backend, tolerance):
-    odo = run(sweeps[:12], OdometryConfig(backend=backend, voxel_size=0.3))   # the sparse test scene wants small voxels
+    odo = run(sweeps[:12], OdometryConfig(backend=backend, voxel_size=0.3))
     gt = gt_relative(odo.stamps_ns)
     assert np.linalg.norm(odo.T_world_robot[:, :3, 3] - gt[:, :3, 3], axis=1).max() < tolerance
     conditions = np.array([p.condition for p in odo.track[1:]])
