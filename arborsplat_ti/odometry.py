@@ -2,8 +2,8 @@
 
 `LidarOdometry.register` follows KISS-ICP's `KissICP.register_frame` step by step (clean, predict,
 deskew, range filter, register against the local map, update the map), with one of two
-registrations behind it (registration.py, `OdometryConfig.backend`): KISS-ICP's point-to-point
-ICP (the default) or scan-to-map VGICP (small_gicp). What differs from KISS-ICP:
+registrations behind it (registration.py, `OdometryConfig.backend`): scan-to-map VGICP
+(small_gicp, the default) or KISS-ICP's point-to-point ICP. What differs from KISS-ICP:
 
 - Settings from the data. `max_range`, `min_range` and `voxel_size` are "auto" by default: the
   first usable scan sets them. Max range: the 95th percentile of its ranges; min range: min(1 m,
@@ -91,11 +91,11 @@ class OdometryConfig:
 
     Chosen on the odometry bench (arborsplat_ti/bench/odometry.py: tuned on some simulated
     orchards and a room, checked on held-out orchards and a street).
-    - backend "kiss": on the bench's pear_harvesting (120 + 60 scans) scan-to-map VGICP
-      (small_gicp; 0.15-0.5 m points, 1.5-4x map voxels) tracks the rows within 1 cm but
-      diverges where the U-turn starts (the yaw rate jumps from 0 to 0.5 rad/s, the
-      constant-velocity guess is 3 deg off), where KISS-ICP's adaptive threshold (2 m) holds.
-      "gicp" stays selectable; the constant-velocity prior serves both.
+    - backend "gicp": with the settings above it beats "kiss" on every tuned variant (ATE train
+      / val: pear_harvesting 0.8 / 0.6 cm against 1.6 / 2.2, apple_dormancy 1.0 / 1.1,
+      ellipsoid_32beam 0.8 / 0.7, fast_2mps 1.8 / 2.0, room 0.7 cm) at about a third of its time
+      per scan. With the fixed 0.4 m voxels and no second deskewing it had diverged where the
+      U-turn starts; now it holds there. "kiss" stays selectable.
     - kiss: max_points_per_voxel 5 (not 20): same accuracy, a quarter of the neighbour tests;
       adaptive threshold from initial_threshold 2 m (the maintainers' advice against "standstill"
       in repetitive corridors is a larger threshold); fixed_threshold overrides it.
@@ -107,7 +107,7 @@ class OdometryConfig:
       degenerate and its pose predicted.
     """
 
-    backend: str = "kiss"               # "kiss" (KISS-ICP point-to-point) or "gicp" (VGICP, small_gicp)
+    backend: str = "gicp"               # "gicp" (VGICP, small_gicp) or "kiss" (KISS-ICP point-to-point)
     max_range: float | str = AUTO       # points beyond [m] dropped; kiss: also its map radius and rotation weight
     min_range: float | str = AUTO       # points nearer [m] dropped (robot body, the operator)
     voxel_size: float | str = AUTO      # [m] gicp: scan downsampling; kiss: map voxel (ICP uses 1.5x, the map 0.5x)
