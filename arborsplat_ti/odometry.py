@@ -210,8 +210,9 @@ def predict_motion(motions: list[tuple[np.ndarray, int]], dt_s: float, span_s: f
 
 def voxel_for_points(points: np.ndarray, target: int) -> float:
     """The voxel size [m] at which `points` (N, 3) keep about `target` points in the ICP cloud
-    (KISS-ICP's, 1.5 voxels): bisection in log size between 1e-3 and 1e3 of the cloud's extent.
-    Registration time grows with those points, so this keeps it about constant across scales."""
+    (KISS-ICP's, 1.5 voxels): bisection in log size between 1e-3 of the cloud's extent and the
+    extent (no more points than `target`: the smallest). Registration time grows with those
+    points, so this keeps it about constant across scales."""
     if len(points) <= target:
         return 1e-3 * max(float(np.ptp(points, axis=0).max()), 1.0) if len(points) else 1.0
     extent = float(np.ptp(points, axis=0).max())

@@ -86,8 +86,10 @@ def sweeps():
 
 
 # The synthetic scene is sparse (57k scattered points over 60 m): "auto" keeps its 3000 ICP points
-# at 0.67 m voxels, too coarse for the millimetre checks below, so they fix the voxel.
-SCENE_CONFIG = OdometryConfig(voxel_size=0.3)
+# at 0.67 m voxels, too coarse for the millimetre checks below, so they fix the voxel; and its
+# scattered points give VGICP's neighbour covariances little surface, so the checks of time,
+# frames and bad input run on KISS-ICP (the backends test below runs both).
+SCENE_CONFIG = OdometryConfig(backend="kiss", voxel_size=0.3)
 
 
 def run(sweeps, config=None, edit=None):
@@ -132,7 +134,7 @@ def test_deskewing_beats_no_deskewing_on_a_fast_curve(sweeps):
     def final_error(odo):
         gt = gt_relative(odo.stamps_ns)
         return np.linalg.norm(odo.T_world_robot[-1, :3, 3] - gt[-1, :3, 3])
-    assert final_error(run(sweeps)) < 0.5 * final_error(run(sweeps, OdometryConfig(voxel_size=0.3, deskew=False)))
+    assert final_error(run(sweeps)) < 0.5 * final_error(run(sweeps, OdometryConfig(backend="kiss", voxel_size=0.3, deskew=False)))
 
 
 def test_poses_at_interpolates_between_scan_poses_and_never_extrapolates(sweeps):
@@ -294,8 +296,8 @@ def test_deskewing_again_with_the_registered_motion_follows_a_wobble():
         odo = run(wobbly, config)
         gt = gt_relative(odo.stamps_ns, wobbling_pose)
         return np.linalg.norm(odo.T_world_robot[:, :3, 3] - gt[:, :3, 3], axis=1).max(), odo.summary()
-    once, once_summary = error(OdometryConfig(redeskew_tolerance=None))
-    twice, summary = error(OdometryConfig(redeskew_tolerance=0.25))
+    once, once_summary = error(OdometryConfig(backend="kiss", redeskew_tolerance=None))
+    twice, summary = error(OdometryConfig(backend="kiss", redeskew_tolerance=0.25))
     assert once_summary["redeskewed"] == 0 and summary["redeskewed"] > 0
     assert twice < 0.5 * once, (twice, once)
 @pytest.mark.parametrize("backend, tolerance", [("kiss", 0.01), ("gicp", 0.05)])
