@@ -533,3 +533,67 @@ def test_a_run_on_ground_truth_poses_writes_the_map_and_resume_equals_uninterrup
     # a checkpoint of another configuration is refused
     with pytest.raises(CheckpointMismatch):
         _run(sequence, tmp_path / "f", dataclasses.replace(full, budget=7), max_keyframes=2, resume=True)
+
+
+# --------------------------------------------------------------------------------------------
+# Multi-view consistency (issue 15): replay and label confidence
+# --------------------------------------------------------------------------------------------
+def test_replay_turns_spread_the_share_and_start_on_the_new_keyframe():
+    turns = [Mapper(MapperConfig(**{**TEST_CFG, "replay_share_current": 0.25})).replay_turn(k) for k in range(8)]
+    assert turns == [False, True, True, True, False, True, True, True]
+    assert not any(Mapper(MapperConfig(**{**TEST_CFG, "replay_share_current": 1.0})).replay_turn(k) for k in range(8))
+
+
+def test_replay_revisits_covisible_keyframes_least_used_first_and_only_their_semantics(sequence):
+    cfg = MapperConfig(**{**TEST_CFG, "steps_per_keyframe": 6})
+    views = list(_views(sequence, cfg, 3))
+    mapper = Mapper(cfg)
+    results = [mapper.process_keyframe(v) for v in views]
+    assert [r.replayed for r in results] == [0, 3, 3]          # half of the steps, none before a past exists
+    # keyframe 1 replays keyframe 0 three times; keyframe 2 starts with the unused keyframe 1
+    assert [k.uses for k in mapper.memory.keyframes] == [4, 2, 0]
+    assert mapper.memory.covisible(views[0].points_world + 100.0) == []   # nothing shares a voxel there
+    # a replay step moves the semantic logits of what the replayed view sees, nothing else
+    replay = mapper.replay_set(views[2])[0]
+    before = {n: mapper.store.active[n].detach().clone() for n in FIELDS}
+    v_photo = float(mapper.balancer.v_photo.detach())
+    mapper.replay_step(replay)
+    for name in FIELDS:
+        same = torch.equal(before[name], mapper.store.active[name].detach())
+        assert same != (name == "sem_logits"), name
+    assert float(mapper.balancer.v_photo.detach()) == v_photo
+    # with replay_geometry the replayed view moves the geometry too
+    mapper.cfg = dataclasses.replace(cfg, replay_geometry=True)
+    mapper.replay_step(replay)
+    assert not torch.equal(before["means"], mapper.store.active["means"].detach())
+    # no-replay: no memory is kept and every step is on the new keyframe
+    m, r = _map(sequence, apply_variant(cfg, "no-replay"), 2)
+    assert len(m.memory) == 0 and [x.replayed for x in r] == [0, 0]
+
+
+def test_label_confidence_follows_the_posterior_the_veto_and_the_map(sequence):
+    cfg = MapperConfig(**{**TEST_CFG, "steps_per_keyframe": 20})
+    view = next(_views(sequence, cfg, 1))
+    vetoed = np.zeros(view.labels_np.shape, bool)
+    vetoed[::3] = True                                  # the first keyframe has no plane yet, so no veto
+    view = dataclasses.replace(view, vetoed=vetoed)
+    mapper = Mapper(cfg)
+    assert mapper.label_confidence(view) is not None
+    peak = torch.from_numpy(view.posterior).max(0).values
+    mapper.process_keyframe(view)
+    conf = mapper.label_confidence(view)
+    _, sem = mapper.render(view)
+    labels = view.labels
+    covered = (sem.alpha >= 0.5) & (labels != 255) & (labels != 0)
+    agrees = torch.argmax(sem.logits, -1) == labels
+    vetoed = torch.from_numpy(vetoed)
+    expect = torch.where(peak > 0, peak, torch.ones_like(peak)) * torch.where(vetoed, 0.5, 1.0)
+    own = covered & agrees
+    assert own.sum() > 1000
+    assert torch.allclose(conf[own], expect[own], atol=1e-5)            # the map agrees: weight 1
+    assert torch.allclose(conf[~covered], expect[~covered])              # the map does not cover it
+    # labels the map contradicts weigh at most 1 - 0.8 + 0.8 p(label) / max p
+    wrong = dataclasses.replace(view, labels=torch.where(covered, (labels % 5) + 1, labels))
+    conf_wrong = mapper.label_confidence(wrong)
+    assert float(conf_wrong[covered].mean()) < 0.5 * float(conf[covered].mean())
+    assert mapper.__class__(apply_variant(cfg, "no-confidence")).label_confidence(view) is None

@@ -14,6 +14,9 @@ re-scored without mapping again:
 - the semantic cloud, naive and fused: voxel centres projected into the keyframes of both
   traversals at their estimated camera poses (the map's frame), covered pixels scored against the
   ground-truth labels (`evaluation.cloud_scoring`), structural mIoU.
+- the multi-view vote ceiling of the training views (`evaluation.multiview`, runs with ground
+  truth): the keyframes' supervision labels and their majority vote over the keyframes that see
+  each pixel (ground-truth depth and poses) against the ground-truth labels, pooled;
 - LPIPS (AlexNet, `evaluation.perceptual`) beside PSNR/SSIM when its weights are on this machine;
   `lpips_status` says why it is missing otherwise.
 - the inventory (RUN/inventory/*.csv) against the sequence's ground_truth/*.csv over the trees,
@@ -54,6 +57,7 @@ from .frames import FrameGroup, FrameRecords, frame_group
 from .inventory import METRIC_KEYS as INVENTORY_KEYS
 from .inventory import score_inventory, seen_objects
 from .labels import PROTOCOL as LABEL_PROTOCOL
+from .multiview import score_vote, training_vote_views
 from .perceptual import load_lpips
 from .report import SampleView, write_report
 from .semantic import ConfusionMatrix
@@ -109,6 +113,7 @@ def evaluate_run(run_dir, device: str = "cpu", sequence: Sequence | None = None)
     trajectories = _trajectory_metrics(run, seq, metrics)
     groups: dict[str, FrameGroup] = {}
     _training_view_metrics(info.get("train_views"), metrics, groups)
+    _multiview_metrics(run, seq, info["config"], metrics)
     views = _map_metrics(run, seq, info["config"], device, metrics, groups)
     cloud = _cloud_metrics(run, seq, info, metrics, groups)
     inventory_scores, inventory = inventory_metrics(run, seq)
@@ -186,6 +191,19 @@ def _training_view_metrics(tv: dict | None, metrics: dict, groups: dict[str, Fra
         "iou_tv": s["iou"],
         "target_miou_tv": tgt.summary()["miou"],
     })
+
+
+def _multiview_metrics(run: Path, seq: Sequence, cfg: dict, metrics: dict) -> None:
+    """miou_tv_supervision and miou_tv_multiview_vote (per class: iou_tv_*); null without ground
+    truth or labels."""
+    mcfg = update(MapperConfig(), cfg["mapper"], "mapper.")
+    views = training_vote_views(run, seq.train, (mcfg.label_width, mcfg.label_height))
+    score = score_vote(views) if views else None
+    for key, cm in (("supervision", None if score is None else score.supervision),
+                    ("multiview_vote", None if score is None else score.vote)):
+        s = cm.summary() if cm is not None else {"miou": None, "iou": None}
+        metrics[f"miou_tv_{key}"], metrics[f"iou_tv_{key}"] = s["miou"], s["iou"]
+    metrics["multiview_vote_views_per_pixel"] = None if score is None else round(score.mean_views, 3)
 
 
 def _map_metrics(run: Path, seq: Sequence, cfg: dict, device: str, metrics: dict,

@@ -122,6 +122,28 @@ class MapperConfig:
     class_caps: dict[str, float] = field(default_factory=dict)    # kappa_c in [0, 1] by class name
     class_floors: dict[str, float] = field(default_factory=dict)  # phi_c >= 0 by class name
 
+    # ---- Multi-view consistency (issue 15; mapping/replay.py) -----------------------------------
+    replay: bool = True                  # keyframe replay: past keyframes that see the new one's
+                                         # surroundings are optimised again while it is mapped
+    replay_share_current: float = 0.5    # share of a keyframe's steps on the new keyframe; the
+                                         # others go to replayed ones, in turn (Gaussian-SLAM: 0.4)
+    replay_views: int = 4                # at most this many past keyframes per new keyframe
+    replay_voxel_m: float = 0.5          # covisibility voxels: a past keyframe is covisible when it
+    replay_min_overlap: float = 0.2      # shares this share of the new keyframe's voxels
+    replay_geometry: bool = False        # replayed views update every field (L_c + L_sem); False:
+                                         # semantic logits only (L_sem), geometry and colour stay the
+                                         # new keyframe's
+    replay_activate: bool = False        # dormant Gaussians the replayed keyframes see are activated
+    replay_min_alpha: float = 0.5        # a replayed view's pixel is supervised only where the
+                                         # active set covers it (rendered opacity at least this):
+                                         # elsewhere its surface is dormant and not in the render
+    label_confidence: bool = True        # weight each pixel's cross-entropy by its label's confidence
+    confidence_agreement: float = 0.8    # strength of the map's vote: weight x (1 - s + s p(label) /
+                                         # max p) where the map so far covers the pixel (opacity >=
+                                         # 0.5; before seeding, so only earlier views speak)
+    confidence_veto_weight: float = 0.5  # weight of pixels whose class the height prior vetoed (its
+                                         # label is the segmenter's second choice)
+
     # ---- Ablation switches (Table IV) ----------------------------------------------------------
     height_prior: bool = True            # False: raw segmenter labels (with sky) supervise
     opacity_norm: bool = True            # False: softmax(S) instead of softmax(S / max(A, eps))
@@ -166,6 +188,12 @@ class MapperConfig:
         if self.budget < 0 or self.max_active <= 0 or self.steps_per_keyframe < 1:
             raise ValueError(f"mapper: budget must be >= 0 (got {self.budget}), max_active > 0 (got "
                              f"{self.max_active}) and steps_per_keyframe >= 1 (got {self.steps_per_keyframe})")
+        if not (0 < self.replay_share_current <= 1 and self.replay_views >= 0 and self.replay_voxel_m > 0
+                and 0 <= self.replay_min_overlap <= 1 and 0 <= self.confidence_agreement <= 1
+                and 0 <= self.confidence_veto_weight <= 1 and 0 <= self.replay_min_alpha < 1):
+            raise ValueError("mapper: replay_share_current must be in (0, 1], replay_views >= 0, replay_voxel_m > 0, "
+                             "replay_min_overlap, confidence_agreement and confidence_veto_weight in [0, 1], "
+                             "replay_min_alpha in [0, 1)")
         for c, k in self.class_ids(self.class_caps, "class_caps").items():
             if not 0.0 <= k <= 1.0:
                 raise ValueError(f"class_caps[{CLASS_NAMES[c]}] must be in [0, 1], got {k}")
@@ -198,6 +226,11 @@ VARIANTS: dict[str, dict] = {
     "ground-cap": {"class_caps": {"ground": 0.15}},      # at the full budget: 15 % ground cap
     "sky-cap": {"class_caps": {"sky": 0.02}},            # reduced budgets: 2 % sky cap ...
     "floors": {"class_caps": {"sky": 0.02}, "class_floors": dict(FLOOR_SHARES)},  # ... with floors
+    "no-replay": {"replay": False},                      # issue 15: each keyframe on its own image only
+    "replay-geometry": {"replay_geometry": True},        # replayed views update geometry and colour too
+    "replay-activate": {"replay_activate": True},        # dormant Gaussians replayed views see come back
+    "no-confidence": {"label_confidence": False},        # unweighted cross-entropy
+    "per-frame": {"replay": False, "label_confidence": False},  # the mapper before issue 15
 }
 
 

@@ -258,14 +258,20 @@ class GaussianStore:
         if self.optimizer is not None:
             self.optimizer.zero_grad(set_to_none=True)
 
-    def step(self, visible: torch.Tensor) -> None:
-        """One Adam step on the active set, leaving rows with visible == False untouched."""
+    def step(self, visible: torch.Tensor, fields: tuple[str, ...] | None = None) -> None:
+        """One Adam step on the active set, leaving rows with visible == False untouched, and, when
+        `fields` names some, every other field (its gradient is dropped, so Adam skips it, its
+        moments and step counter included)."""
         if self.optimizer is None or self.n_active == 0:
             return
+        if fields is not None:
+            for name in self.trainable:
+                if name not in fields:
+                    self.active[name].grad = None
         hidden = torch.nonzero(~visible).squeeze(1)
         saved = {}
         if hidden.numel():
-            for name in self.trainable:
+            for name in (n for n in self.trainable if self.active[n].grad is not None):
                 p = self.active[name]
                 st = self.optimizer.state[p]
                 saved[name] = (p.data[hidden].clone(), st["exp_avg"][hidden].clone(),

@@ -51,14 +51,21 @@ def normalized_logits(S: torch.Tensor, A: torch.Tensor, opacity_norm: bool = Tru
 
 
 def semantic_loss(S: torch.Tensor, A: torch.Tensor, labels: torch.Tensor, opacity_norm: bool = True,
-                  eps: float = 1e-3) -> torch.Tensor:
+                  eps: float = 1e-3, weights: torch.Tensor | None = None) -> torch.Tensor:
     """Eq. 3 with uniform class weights: mean cross-entropy of softmax(S / max(A, eps)) over the
-    pixels whose label is not IGNORE. labels: (H, W) int64. Zero (with a graph) if none is."""
+    pixels whose label is not IGNORE. labels: (H, W) int64. Zero (with a graph) if none is.
+
+    weights: (H, W) per-pixel factors in [0, 1] (label confidence); the sum of the weighted terms
+    is still divided by the number of labelled pixels, so weights of 1 give the plain mean."""
     z = normalized_logits(S, A, opacity_norm, eps).reshape(-1, S.shape[-1])
     y = labels.reshape(-1)
-    if not bool((y != IGNORE).any()):
+    labelled = y != IGNORE
+    if not bool(labelled.any()):
         return z.sum() * 0.0
-    return F.cross_entropy(z, y, ignore_index=IGNORE)
+    if weights is None:
+        return F.cross_entropy(z, y, ignore_index=IGNORE)
+    ce = F.cross_entropy(z, y, ignore_index=IGNORE, reduction="none")
+    return (ce * weights.reshape(-1)).sum() / labelled.sum()
 
 
 class LossBalancer(torch.nn.Module):
@@ -77,8 +84,9 @@ class LossBalancer(torch.nn.Module):
         else:
             self.register_buffer("v_sem", torch.tensor(float(v_sem)))
 
-    def forward(self, l_photo: torch.Tensor, l_sem: torch.Tensor | None) -> torch.Tensor:
-        total = 0.5 * torch.exp(-self.v_photo) * l_photo + 0.5 * self.v_photo
+    def forward(self, l_photo: torch.Tensor | None, l_sem: torch.Tensor | None) -> torch.Tensor:
+        """l_photo None: a semantics-only step (a replayed view), which leaves v_photo alone."""
+        total = 0.0 if l_photo is None else 0.5 * torch.exp(-self.v_photo) * l_photo + 0.5 * self.v_photo
         if l_sem is not None:
             total = total + 0.5 * torch.exp(-self.v_sem) * l_sem + 0.5 * self.v_sem
         return total

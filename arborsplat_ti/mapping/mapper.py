@@ -25,11 +25,12 @@ import torch
 
 from kernels.rasterize import rasterize
 
-from ..classes import SKY
+from ..classes import IGNORE, SKY
 from .config import MapperConfig
 from .gaussians import GaussianStore, SwapStats
-from .losses import LossBalancer, gaussian_window, photometric_loss, semantic_loss
+from .losses import LossBalancer, gaussian_window, normalized_logits, photometric_loss, semantic_loss
 from .refinement import DensifyStats, RefineStats, refine
+from .replay import KeyframeMemory, ReplayView, VisibleUnion
 from .seeding import seed_gaussians
 from .sh import eval_colors
 from .views import KeyframeView
@@ -51,7 +52,8 @@ class KeyframeResult:
     n_active: int                       # after refinement
     n_dormant: int
     weights: dict[str, float]           # loss weights 0.5 exp(-v_k) after the keyframe
-    seconds: dict[str, float] = field(default_factory=dict)  # activate, seed, optimize, evaluate, refine
+    seconds: dict[str, float] = field(default_factory=dict)  # activate, confidence, seed, optimize, evaluate, refine
+    replayed: int = 0                   # of the steps, those on past keyframes (replay)
 
 
 def store_lrs(cfg: MapperConfig) -> dict[str, float]:
@@ -83,6 +85,7 @@ class Mapper:
         self.generator = torch.Generator().manual_seed(cfg.seed)
         self.caps = cfg.class_ids(cfg.class_caps, "class_caps")
         self.floors = cfg.class_ids(cfg.class_floors, "class_floors")
+        self.memory = KeyframeMemory(cfg.replay_voxel_m, cfg.replay_min_overlap, cfg.replay_views)
         self.keyframes_done = 0
 
     # ------------------------------------------------------------------------------------------
@@ -92,18 +95,26 @@ class Mapper:
         else optimize until it returns True (checked after each step; at least one step)."""
         t = {}
         t0 = time.perf_counter()
-        swap = self.store.activate(view.points_world, view.visible)   # 5. active/dormant swap by 0.1 m voxels
+        replays = self.replay_set(view)                               # past keyframes that see this place
+        swap = self.store.activate(view.points_world, self.visible_space(view, replays))  # 5. active/dormant swap
         t["activate"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        confidence = self.label_confidence(view)                      # label weights, the map so far voting
+        t["confidence"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         seeded = seed_gaussians(self.store, view, self.cfg)           # new Gaussians in voxels no active one holds
         t["seed"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         peak = self.store.n_active
         stats = DensifyStats.zeros(peak, self.device)
-        first, last, steps = None, None, 0
+        first, last, steps, replayed = None, None, 0, 0
         while True:                                                   # 7. optimize until next / N steps
-            last = self.optimize_step(view, stats)
-            first = first or last
+            if replays and self.replay_turn(steps):                   # a past keyframe, in turn
+                self.replay_step(replays[replayed % len(replays)])
+                replayed += 1
+            else:                                                     # the new keyframe
+                last = self.optimize_step(view, stats, confidence)
+                first = first or last
             steps += 1
             if (steps >= self.cfg.steps_per_keyframe) if should_stop is None else should_stop():
                 break
@@ -114,10 +125,75 @@ class Mapper:
         t0 = time.perf_counter()
         refined = self.refine(view, stats)                            # class-budgeted densification + pruning
         t["refine"] = time.perf_counter() - t0
+        if self.replays:
+            self.memory.add(view, confidence)                         # for the keyframes to come
         self.keyframes_done += 1
         peak = max(peak, self.store.n_active)
         return KeyframeResult(view.stamp_ns, steps, swap, seeded, refined, first, last, psnr, labels, render, peak,
-                              self.store.n_active, self.store.n_dormant, self.balancer.weights(), t)
+                              self.store.n_active, self.store.n_dormant, self.balancer.weights(), t, replayed)
+
+    # ------------------------------------------------------------------------------------------
+    # Multi-view consistency: replay and label confidence
+    # ------------------------------------------------------------------------------------------
+    @property
+    def replays(self) -> bool:
+        """Replay runs: semantics-only replay needs a semantic field."""
+        return self.cfg.replay and self.cfg.replay_views > 0 and (self.cfg.replay_geometry or self.cfg.learns_semantics)
+
+    def replay_set(self, view: KeyframeView) -> list[ReplayView]:
+        """The past keyframes replayed with this one, on the device (see mapping/replay.py)."""
+        if not self.replays:
+            return []
+        cfg = self.cfg
+        return [self.memory.materialise(i, self.device, cfg.render_width, cfg.render_height, cfg.near_m, cfg.far_m)
+                for i in self.memory.select(view.points_world, self.generator)]
+
+    def visible_space(self, view: KeyframeView, replays: list[ReplayView]):
+        """What activation keeps besides the voxel rule: the keyframe's visible space, and with
+        `replay_activate` the replayed keyframes' too."""
+        spaces = [s for s in [view.visible] + [r.view.visible for r in replays if self.cfg.replay_activate]
+                  if s is not None]
+        return None if not spaces else spaces[0] if len(spaces) == 1 else VisibleUnion(spaces)
+
+    def replay_turn(self, step: int) -> bool:
+        """Whether step `step` goes to a replayed keyframe: 1 - replay_share_current of the steps,
+        spread evenly, the first on the new keyframe."""
+        r = 1.0 - self.cfg.replay_share_current
+        return math.floor((step + 1) * r + 1e-9) > math.floor(step * r + 1e-9)
+
+    def replay_step(self, replay: ReplayView) -> None:
+        """One step on a past keyframe: L_sem where the active set covers it (and L_c with
+        `replay_geometry`); semantic logits only, unless `replay_geometry`."""
+        self.memory.keyframes[replay.index].uses += 1
+        self.optimize_step(replay.view, None, replay.confidence, geometry=self.cfg.replay_geometry,
+                           min_alpha=self.cfg.replay_min_alpha)
+
+    @torch.no_grad()
+    def label_confidence(self, view: KeyframeView) -> torch.Tensor | None:
+        """(h, w) float32 weight of each pixel's cross-entropy, or None (`label_confidence` off):
+        the target posterior's peak (the segmenter's relative score after the height prior's
+        vetoes; 1 on sky), times `confidence_veto_weight` where the prior replaced the segmenter's
+        class, times the map's agreement where the Gaussians of earlier keyframes cover the pixel
+        (rendered opacity >= 0.5): 1 - s + s p(label) / max_c p(c) of their rendered class
+        probabilities, s = `confidence_agreement`."""
+        cfg = self.cfg
+        if not cfg.label_confidence or view.labels is None or not cfg.learns_semantics:
+            return None
+        h, w = view.labels.shape
+        conf = torch.ones((h, w), device=self.device)
+        if view.posterior is not None:
+            peak = torch.from_numpy(view.posterior).to(self.device).max(dim=0).values
+            conf = torch.where(peak > 0, peak, conf)
+        if view.vetoed is not None:
+            conf[torch.from_numpy(view.vetoed).to(self.device)] *= cfg.confidence_veto_weight
+        if self.store.n_active and cfg.confidence_agreement > 0:
+            _, sem = self.render(view)
+            prob = torch.softmax(normalized_logits(sem.logits, sem.alpha, cfg.opacity_norm, cfg.opacity_eps), dim=-1)
+            lab = view.labels.clamp_max(prob.shape[-1] - 1)
+            agree = prob.gather(-1, lab[..., None])[..., 0] / prob.max(dim=-1).values
+            covered = (sem.alpha >= 0.5) & (view.labels != IGNORE) & (view.labels != SKY)
+            conf = torch.where(covered, conf * (1.0 - cfg.confidence_agreement + cfg.confidence_agreement * agree), conf)
+        return conf
 
     # ------------------------------------------------------------------------------------------
     def render(self, view: KeyframeView):
@@ -141,24 +217,39 @@ class Mapper:
                         view.K_label, view.label_width, view.label_height, **common)
         return out, sem
 
-    def optimize_step(self, view: KeyframeView, stats: DensifyStats) -> dict[str, float]:
-        """One Adam step on the keyframe; returns the loss values."""
+    def optimize_step(self, view: KeyframeView, stats: DensifyStats | None, confidence: torch.Tensor | None = None,
+                      geometry: bool = True, min_alpha: float | None = None) -> dict[str, float]:
+        """One Adam step on the keyframe; returns the loss values.
+
+        stats: densification statistics to accumulate (None: not counted, a replayed view);
+        confidence: (h, w) weights of the cross-entropy; geometry False: L_sem only and only the
+        semantic logits step; min_alpha: supervise semantics only where the render's opacity
+        reaches it (a replayed view, whose surface may be dormant)."""
         cfg = self.cfg
         self.store.zero_grad()
         self.balancer_opt.zero_grad(set_to_none=True)
         out, sem = self.render(view)
-        l_photo = photometric_loss(out.color, view.image, self.window, cfg.ssim_weight)
+        l_photo = photometric_loss(out.color, view.image, self.window, cfg.ssim_weight) if geometry else None
         l_sem = None
         if cfg.learns_semantics and view.labels is not None:
-            l_sem = semantic_loss(sem.logits, sem.alpha, view.labels, cfg.opacity_norm, cfg.opacity_eps)
+            weights = confidence
+            if min_alpha is not None:
+                covered = (sem.alpha.detach() >= min_alpha).to(torch.float32)
+                weights = covered if weights is None else weights * covered
+            l_sem = semantic_loss(sem.logits, sem.alpha, view.labels, cfg.opacity_norm, cfg.opacity_eps, weights)
+        if l_photo is None and l_sem is None:
+            return {}
         total = self.balancer(l_photo, l_sem)
         total.backward()
-        stats.accumulate(out.means2d_grad, out.visible, out.radii, view.width, view.height)
+        if stats is not None:
+            stats.accumulate(out.means2d_grad, out.visible, out.radii, view.width, view.height)
         visible = out.visible if sem is None or sem is out else (out.visible | sem.visible)
-        self.store.step(visible)
-        self.balancer_opt.step()
-        return {"photo": float(l_photo.detach()), "sem": float(l_sem.detach()) if l_sem is not None else float("nan"),
-                "total": float(total.detach())}
+        self.store.step(visible, None if geometry else ("sem_logits",))
+        if geometry:
+            self.balancer_opt.step()
+        nan = float("nan")
+        return {"photo": float(l_photo.detach()) if l_photo is not None else nan,
+                "sem": float(l_sem.detach()) if l_sem is not None else nan, "total": float(total.detach())}
 
     @torch.no_grad()
     def evaluate(self, view: KeyframeView) -> tuple[float, np.ndarray | None, torch.Tensor]:
@@ -190,7 +281,7 @@ class Mapper:
     def state_dict(self) -> dict:
         return {"store": self.store.state_dict(), "balancer": self.balancer.state_dict(),
                 "balancer_opt": self.balancer_opt.state_dict(), "generator": self.generator.get_state(),
-                "keyframes_done": self.keyframes_done}
+                "keyframes_done": self.keyframes_done, "memory": self.memory.state_dict()}
 
     def load_state_dict(self, state: dict) -> None:
         self.store.load_state_dict(state["store"])
@@ -198,3 +289,4 @@ class Mapper:
         self.balancer_opt.load_state_dict(state["balancer_opt"])
         self.generator.set_state(state["generator"])
         self.keyframes_done = int(state["keyframes_done"])
+        self.memory.load_state_dict(state["memory"])

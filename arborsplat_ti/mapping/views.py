@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ..classes import IGNORE, SKY
 from ..data.reader import CameraFrame, backproject
 from ..geometry import invert
 from ..imaging import min_pool_depth, photometric_target, resize_labels, sky_mask
@@ -93,6 +94,7 @@ class KeyframeView:
     full_size: tuple[int, int]       # (W, H) of the camera image
     gt_labels: np.ndarray | None     # (h, w) uint8 ground-truth labels at the label size, if known
     visible: VisibleSpace | None = None  # what the keyframe sees (activation beyond the voxel rule)
+    vetoed: np.ndarray | None = None     # (h, w) bool: the height prior replaced the segmenter's class
 
     @property
     def cam_center(self) -> torch.Tensor:
@@ -179,7 +181,7 @@ def prepare_view(frame: CameraFrame, T_world_cam: np.ndarray, target: SemanticTa
     rgb = frame.rgb[v, u].astype(np.float32) / 255.0
     world = pts.astype(np.float64) @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
 
-    labels = labels_np = posterior = None
+    labels = labels_np = posterior = vetoed = None
     if target is not None:
         labels_np = target.labels if cfg.height_prior else target.raw_labels
         if labels_np.shape != (cfg.label_height, cfg.label_width):
@@ -187,6 +189,9 @@ def prepare_view(frame: CameraFrame, T_world_cam: np.ndarray, target: SemanticTa
                              f"{cfg.label_width}x{cfg.label_height}")
         labels = torch.from_numpy(labels_np.astype(np.int64)).to(device)
         posterior = target.posterior
+        if cfg.height_prior:
+            vetoed = ((target.raw_labels != target.labels) & (target.labels != IGNORE) & (target.labels != SKY)
+                      & (target.raw_labels != IGNORE))
     gt = frame.labels_gt
     gt = None if gt is None else resize_labels(gt, cfg.label_width, cfg.label_height)
 
@@ -209,4 +214,5 @@ def prepare_view(frame: CameraFrame, T_world_cam: np.ndarray, target: SemanticTa
         posterior=posterior, points_world=torch.as_tensor(world, **f32),
         point_rgb=torch.as_tensor(rgb, **f32), point_pixel=np.stack([u, v], 1),
         point_depth=pts[:, 2].astype(np.float32), full_size=(W, H), gt_labels=gt, visible=visible,
+        vetoed=vetoed,
     )

@@ -1,0 +1,138 @@
+"""The multi-view ceiling of the training views: what a majority vote over every keyframe's
+supervision labels reaches at each training keyframe (issue 15, item 1).
+
+Each training keyframe's pixel (at the label resolution) is lifted with the ground-truth depth at
+its centre into the world at the ground-truth camera pose and projected into every other
+training keyframe; where it lands inside that image and that keyframe's ground-truth depth there
+agrees with the point's depth (within max(`rel_tol` z, `abs_tol_m`): the surface is seen, not
+occluded), that keyframe's supervision label there is one vote. Pixels without ground-truth depth
+(sky) are directions: they vote where the direction lands on another keyframe's sky. The pixel's
+own label is a vote too and wins ties; a pixel with no vote keeps its own label (ignore included,
+which counts as wrong, as in every score here). The vote labels and the supervision itself are
+scored against the ground-truth labels with the pooled confusion matrix of `evaluation.semantic`.
+
+This uses ground truth twice (depth and poses), so it is a ceiling for a map that learns from
+these labels, not a method: it says how much of the supervision's per-frame error several views
+of the same surface can correct.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..classes import IGNORE, NUM_CLASSES
+from ..data.formats import read_labels, stamp_name
+from ..imaging import resize_labels
+from .semantic import ConfusionMatrix
+from .trajectory import read_tum
+
+
+@dataclass
+class VoteView:
+    """One training keyframe at the label resolution, with ground truth."""
+
+    K: np.ndarray              # (3, 3) intrinsics at the label size
+    T_world_cam: np.ndarray    # (4, 4) ground-truth camera pose
+    depth_m: np.ndarray        # (h, w) float32 ground-truth depth along z [m], 0 = none (sky)
+    labels: np.ndarray         # (h, w) uint8 supervision labels (255 = ignore)
+    gt_labels: np.ndarray      # (h, w) uint8 ground-truth labels (255 = ignore)
+
+
+@dataclass
+class VoteScore:
+    supervision: ConfusionMatrix
+    vote: ConfusionMatrix
+    mean_views: float          # mean number of keyframes (itself included) voting on a pixel
+
+
+def _rays(K: np.ndarray, h: int, w: int) -> np.ndarray:
+    """(h*w, 3) camera-frame rays through the pixel centres with z = 1."""
+    v, u = np.mgrid[0:h, 0:w]
+    return np.stack([(u.ravel() + 0.5 - K[0, 2]) / K[0, 0], (v.ravel() + 0.5 - K[1, 2]) / K[1, 1],
+                     np.ones(h * w)], axis=1)
+
+
+def _votes_from(src: VoteView, dst: VoteView, rays: np.ndarray, rel_tol: float, abs_tol_m: float
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """The labels `dst` gives to `src`'s pixels: (n,) pixel indices of src that dst sees and their
+    (n,) labels (ignore votes dropped)."""
+    h, w = dst.labels.shape
+    d = src.depth_m.reshape(-1).astype(np.float64)
+    surface = d > 0
+    T = np.linalg.inv(dst.T_world_cam) @ src.T_world_cam            # src camera -> dst camera
+    # surface pixels are points; sky pixels are directions (rotation only)
+    pc = np.where(surface[:, None], rays * d[:, None], rays) @ T[:3, :3].T
+    pc[surface] += T[:3, 3]
+    z = pc[:, 2]
+    ok = z > 1e-6
+    zs = np.where(ok, z, 1.0)
+    u = np.floor(pc[:, 0] / zs * dst.K[0, 0] + dst.K[0, 2])
+    v = np.floor(pc[:, 1] / zs * dst.K[1, 1] + dst.K[1, 2])
+    ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    idx = np.nonzero(ok)[0]
+    ui, vi = u[idx].astype(np.int64), v[idx].astype(np.int64)
+    d_dst = dst.depth_m[vi, ui].astype(np.float64)
+    seen = np.where(surface[idx], (d_dst > 0) & (np.abs(z[idx] - d_dst) <= np.maximum(rel_tol * z[idx], abs_tol_m)),
+                    d_dst <= 0)
+    idx, lab = idx[seen], dst.labels[vi[seen], ui[seen]]
+    keep = lab != IGNORE
+    return idx[keep], lab[keep]
+
+
+def vote_labels(views: list[VoteView], i: int, rel_tol: float = 0.05, abs_tol_m: float = 0.1
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Majority-vote labels of view i: ((h, w) uint8 labels, (h, w) int number of voting views)."""
+    src = views[i]
+    h, w = src.labels.shape
+    rays = _rays(src.K, h, w)
+    own = src.labels.reshape(-1)
+    counts = np.zeros((h * w, NUM_CLASSES), np.float64)
+    has_own = own != IGNORE
+    counts[np.nonzero(has_own)[0], own[has_own]] = 1.5        # itself: one vote, and it wins ties
+    n_views = has_own.astype(np.int64)
+    for j, dst in enumerate(views):
+        if j == i:
+            continue
+        idx, lab = _votes_from(src, dst, rays, rel_tol, abs_tol_m)
+        np.add.at(counts, (idx, lab.astype(np.int64)), 1.0)
+        n_views[idx] += 1
+    voted = np.where(counts.max(axis=1) > 0, counts.argmax(axis=1), own).astype(np.uint8)
+    return voted.reshape(h, w), n_views.reshape(h, w)
+
+
+def score_vote(views: list[VoteView], rel_tol: float = 0.05, abs_tol_m: float = 0.1) -> VoteScore:
+    """The supervision and its multi-view vote against ground truth, pooled over the views."""
+    sup, vote, n_total, px = ConfusionMatrix(), ConfusionMatrix(), 0, 0
+    for i, view in enumerate(views):
+        voted, n = vote_labels(views, i, rel_tol, abs_tol_m)
+        sup.update(view.gt_labels, view.labels)
+        vote.update(view.gt_labels, voted)
+        n_total, px = n_total + int(n.sum()), px + n.size
+    return VoteScore(sup, vote, n_total / max(px, 1))
+
+
+def training_vote_views(run: Path, trav, label_size: tuple[int, int]) -> list[VoteView]:
+    """The run's training keyframes with what the vote needs: supervision labels (the run's
+    labels/train/<stamp>.png), ground-truth pose (gt_train.tum), depth and labels; keyframes
+    missing any of them are left out. label_size: (w, h)."""
+    gt_path = run / "gt_train.tum"
+    if not gt_path.is_file():
+        return []
+    stamps, T_world_robot = read_tum(gt_path)
+    by_stamp = {f.stamp_ns: f for f in trav.inline_frames}
+    w, h = label_size
+    views = []
+    for stamp, T_wr in zip(stamps, T_world_robot):
+        frame = by_stamp.get(int(stamp))
+        path = run / "labels" / "train" / f"{stamp_name(int(stamp))}.png"
+        if frame is None or not path.is_file():
+            continue
+        depth, gt = frame.depth_gt_m, frame.labels_gt
+        if depth is not None and gt is not None:
+            # nearest sampling at the label pixels' centres: depths are never blended across edges
+            views.append(VoteView(frame.camera.scaled(w, h).K, T_wr @ frame.camera.T_robot_cam,
+                                  resize_labels(depth, w, h), read_labels(path), resize_labels(gt, w, h)))
+        frame.release()
+    return views

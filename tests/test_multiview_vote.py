@@ -1,0 +1,52 @@
+"""The multi-view vote ceiling (evaluation.multiview) on a scene small enough to predict by hand:
+three cameras 0.2 m apart looking at a wall 5 m ahead, sky above it."""
+import numpy as np
+
+from arborsplat_ti.classes import GROUND, SKY, TRUNK, CANOPY
+from arborsplat_ti.evaluation.multiview import VoteView, score_vote, vote_labels
+
+W, H, F = 20, 12, 20.0
+K = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1.0]])
+
+
+def _view(x_m: float, labels: np.ndarray, depth: np.ndarray) -> VoteView:
+    T = np.eye(4)
+    T[0, 3] = x_m
+    gt = np.full((H, W), GROUND, np.uint8)
+    gt[:3] = SKY
+    return VoteView(K, T, depth, labels, gt)
+
+
+def _wall() -> tuple[np.ndarray, np.ndarray]:
+    depth = np.full((H, W), 5.0, np.float32)
+    depth[:3] = 0.0                                     # sky: no depth
+    labels = np.full((H, W), GROUND, np.uint8)
+    labels[:3] = SKY
+    return depth, labels
+
+
+def test_two_views_correct_a_third_and_sky_votes_by_direction():
+    depth, right = _wall()
+    wrong = right.copy()
+    wrong[5:8, 8:12] = TRUNK                            # one frame's segmentation error on the wall
+    wrong[0, 8:12] = CANOPY                             # and one in its sky
+    views = [_view(0.0, wrong, depth), _view(0.2, right, depth), _view(0.4, right, depth)]
+    voted, n = vote_labels(views, 0)
+    assert (voted == right).all()                       # 2 votes against its own 1 (+ tie-break)
+    assert n[6, 10] == 3 and n[0, 10] == 3
+    score = score_vote(views)
+    assert score.vote.miou() == 1.0
+    assert score.supervision.miou() < 0.9
+
+
+def test_occluded_views_do_not_vote_and_ties_keep_the_own_label():
+    depth, right = _wall()
+    wrong = right.copy()
+    wrong[5:8, 8:12] = TRUNK
+    occluded = depth.copy()
+    occluded[4:9, 6:14] = 2.0                           # something at 2 m hides the patch from view 2
+    views = [_view(0.0, wrong, depth), _view(0.2, right, depth), _view(0.4, right, occluded)]
+    voted, n = vote_labels(views, 0)
+    assert n[6, 10] == 2                                # itself and view 1 only
+    assert (voted[5:8, 8:12] == TRUNK).all()            # one vote each way: its own label stays
+    assert (voted[9:] == GROUND).all()
