@@ -95,7 +95,7 @@ def _run_arguments(p: argparse.ArgumentParser, study: str) -> None:
     p.add_argument("--mcap", type=Path, default=None, help="write an MCAP recording (Foxglove JSON schemas)")
     p.add_argument("--quiet", action="store_true", help="no progress display")
     p.set_defaults(stages=stages, steps_per_keyframe=None, realtime=False, speed=1.0, variant="full",
-                   max_keyframes=None, resume=False, checkpoint_every_s=None)
+                   max_keyframes=None, resume=False, checkpoint_every_s=None, refine_steps=None)
     if study != "map":
         return
     mode = p.add_mutually_exclusive_group()
@@ -106,6 +106,8 @@ def _run_arguments(p: argparse.ArgumentParser, study: str) -> None:
     p.add_argument("--speed", type=float, default=1.0, help="replay speed factor for --realtime")
     p.add_argument("--variant", choices=sorted(VARIANTS), default="full", help="ablation variant (Table IV)")
     p.add_argument("--max-keyframes", type=int, default=None, help="map only the first N training keyframes")
+    p.add_argument("--refine-steps", type=int, default=None, metavar="N",
+                   help="= --set mapper.refine_steps=N: a final pass of N steps over all keyframes")
     p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
     p.add_argument("--checkpoint-every-s", type=float, default=None, metavar="S",
                    help="least wall time between checkpoints; default: after every keyframe in the "
@@ -128,7 +130,8 @@ def _run(a) -> dict:
     from .run import OnlineRun, RunOptions
     from .sim.generate import ensure_demo
 
-    overrides = list(a.set) + ([f"segmenter={a.segmenter}"] if a.segmenter else [])
+    overrides = (list(a.set) + ([f"segmenter={a.segmenter}"] if a.segmenter else [])
+                 + ([f"mapper.refine_steps={a.refine_steps}"] if a.refine_steps is not None else []))
     cfg = load_run_config(a.config if a.config is not None else DEFAULT_CONFIG, overrides)
     if a.sequence is None:
         sequence = ensure_demo(DEMO_ROOT, progress=not a.quiet)

@@ -597,3 +597,14 @@ def test_label_confidence_follows_the_posterior_the_veto_and_the_map(sequence):
     conf_wrong = mapper.label_confidence(wrong)
     assert float(conf_wrong[covered].mean()) < 0.5 * float(conf[covered].mean())
     assert mapper.__class__(apply_variant(cfg, "no-confidence")).label_confidence(view) is None
+
+
+def test_final_pass_steps_over_every_keyframe_once(sequence):
+    cfg = MapperConfig(**{**TEST_CFG, "steps_per_keyframe": 3, "refine_steps": 5, "replay": False})
+    mapper, _ = _map(sequence, cfg, 2)
+    assert len(mapper.memory) == 2                      # kept for the final pass without replay
+    adam = mapper.store.adam_steps()["means"]
+    assert mapper.final_pass()["steps"] == 5
+    assert mapper.store.adam_steps()["means"] == adam + 5
+    assert mapper.final_pass()["steps"] == 0            # once
+    assert Mapper(dataclasses.replace(cfg, refine_steps=0)).final_pass()["steps"] == 0

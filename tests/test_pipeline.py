@@ -76,6 +76,9 @@ def test_metrics_present_and_sane(full_run):
     assert m["iou_tv"]["ground"] > 0.5 and set(m["iou_ho"]) == {"sky", "ground", "canopy", "trunk", "trellis",
                                                                    "fruit"}
     assert m["steps_per_keyframe_median"] == STEPS
+    # the multi-view ceiling (issue 15) starts from the supervision the map was trained on
+    assert m["miou_tv_supervision"] == m["target_miou_tv"] and m["multiview_vote_views_per_pixel"] > 1
+    assert 0.1 < m["miou_tv_multiview_vote"] <= 1.0
     assert 0 < m["max_active_gaussians"] <= m["n_gaussians"]
 
 

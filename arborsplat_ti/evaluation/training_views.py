@@ -48,7 +48,7 @@ class TrainingViewScore:
         if target_labels is not None and result.labels is not None:
             self.agreement.update(target_labels, result.labels)
         self.records.append({
-            "stamp_ns": result.stamp_ns, "steps": result.steps, "psnr_db": round(result.psnr_db, 4),
+            "stamp_ns": result.stamp_ns, "steps": result.steps, "replayed": result.replayed, "psnr_db": round(result.psnr_db, 4),
             "seeded": result.seeded, "kept": result.swap.kept, "deactivated": result.swap.deactivated,
             "reactivated": result.swap.reactivated, "densified": result.refine.selected,
             "split": result.refine.split, "pruned": result.refine.pruned,

@@ -143,6 +143,8 @@ class MapperConfig:
                                          # 0.5; before seeding, so only earlier views speak)
     confidence_veto_weight: float = 0.5  # weight of pixels whose class the height prior vetoed (its
                                          # label is the segmenter's second choice)
+    refine_steps: int = 0                # final pass: this many steps over all keyframes after the
+                                         # training traversal (`--refine-steps N`; 0 = none)
 
     # ---- Ablation switches (Table IV) ----------------------------------------------------------
     height_prior: bool = True            # False: raw segmenter labels (with sky) supervise
@@ -190,10 +192,11 @@ class MapperConfig:
                              f"{self.max_active}) and steps_per_keyframe >= 1 (got {self.steps_per_keyframe})")
         if not (0 < self.replay_share_current <= 1 and self.replay_views >= 0 and self.replay_voxel_m > 0
                 and 0 <= self.replay_min_overlap <= 1 and 0 <= self.confidence_agreement <= 1
-                and 0 <= self.confidence_veto_weight <= 1 and 0 <= self.replay_min_alpha < 1):
+                and 0 <= self.confidence_veto_weight <= 1 and 0 <= self.replay_min_alpha < 1
+                and self.refine_steps >= 0):
             raise ValueError("mapper: replay_share_current must be in (0, 1], replay_views >= 0, replay_voxel_m > 0, "
                              "replay_min_overlap, confidence_agreement and confidence_veto_weight in [0, 1], "
-                             "replay_min_alpha in [0, 1)")
+                             "replay_min_alpha in [0, 1), refine_steps >= 0")
         for c, k in self.class_ids(self.class_caps, "class_caps").items():
             if not 0.0 <= k <= 1.0:
                 raise ValueError(f"class_caps[{CLASS_NAMES[c]}] must be in [0, 1], got {k}")

@@ -11,6 +11,12 @@ over the same positions, covariances and opacities, without SH (paper Sec. III-B
 logits are not an input of the colour output, so L_c never reaches them; L_sem reaches them and,
 through S and A, the geometry. Rows not visible in the step's render are left untouched by the
 optimizer step (GaussianStore.step), so logits change only while active and visible.
+
+Multi-view consistency (issue 15): a share of each keyframe's steps goes to past keyframes that
+see the same place (`replay_*`, mapping/replay.py), by default on their semantic logits only; each
+pixel's cross-entropy is weighted by its label's confidence (`label_confidence`), in which the
+map's render before the keyframe is seeded votes; `refine_steps` adds a final pass over all
+keyframes after the traversal.
 """
 from __future__ import annotations
 
@@ -87,6 +93,7 @@ class Mapper:
         self.floors = cfg.class_ids(cfg.class_floors, "class_floors")
         self.memory = KeyframeMemory(cfg.replay_voxel_m, cfg.replay_min_overlap, cfg.replay_views)
         self.keyframes_done = 0
+        self.final_pass_done = False
 
     # ------------------------------------------------------------------------------------------
     def process_keyframe(self, view: KeyframeView,
@@ -125,12 +132,30 @@ class Mapper:
         t0 = time.perf_counter()
         refined = self.refine(view, stats)                            # class-budgeted densification + pruning
         t["refine"] = time.perf_counter() - t0
-        if self.replays:
+        if self.remembers:
             self.memory.add(view, confidence)                         # for the keyframes to come
         self.keyframes_done += 1
         peak = max(peak, self.store.n_active)
         return KeyframeResult(view.stamp_ns, steps, swap, seeded, refined, first, last, psnr, labels, render, peak,
                               self.store.n_active, self.store.n_dormant, self.balancer.weights(), t, replayed)
+
+    def final_pass(self) -> dict[str, float]:
+        """The optional pass over all keyframes after the traversal (`refine_steps` steps, as the
+        GS-SLAM systems report separately): keyframe by keyframe in mapping order, each gets its
+        share of the steps with what it sees active, L_c + L_sem on every field. Returns its
+        steps and seconds."""
+        n, k = self.cfg.refine_steps, len(self.memory)
+        t0 = time.perf_counter()
+        if n == 0 or k == 0 or self.final_pass_done:        # once (a resumed run may end twice)
+            return {"steps": 0, "seconds": 0.0}
+        self.final_pass_done = True
+        cfg = self.cfg
+        for i in range(k):
+            replay = self.memory.materialise(i, self.device, cfg.render_width, cfg.render_height, cfg.near_m, cfg.far_m)
+            self.store.activate(replay.view.points_world, replay.view.visible)
+            for _ in range(n // k + (i < n % k)):
+                self.optimize_step(replay.view, None, replay.confidence)
+        return {"steps": n, "seconds": time.perf_counter() - t0}
 
     # ------------------------------------------------------------------------------------------
     # Multi-view consistency: replay and label confidence
@@ -139,6 +164,11 @@ class Mapper:
     def replays(self) -> bool:
         """Replay runs: semantics-only replay needs a semantic field."""
         return self.cfg.replay and self.cfg.replay_views > 0 and (self.cfg.replay_geometry or self.cfg.learns_semantics)
+
+    @property
+    def remembers(self) -> bool:
+        """Keyframes are kept for later: for replay or for the final pass."""
+        return self.replays or self.cfg.refine_steps > 0
 
     def replay_set(self, view: KeyframeView) -> list[ReplayView]:
         """The past keyframes replayed with this one, on the device (see mapping/replay.py)."""
@@ -281,7 +311,8 @@ class Mapper:
     def state_dict(self) -> dict:
         return {"store": self.store.state_dict(), "balancer": self.balancer.state_dict(),
                 "balancer_opt": self.balancer_opt.state_dict(), "generator": self.generator.get_state(),
-                "keyframes_done": self.keyframes_done, "memory": self.memory.state_dict()}
+                "keyframes_done": self.keyframes_done, "memory": self.memory.state_dict(),
+                "final_pass_done": self.final_pass_done}
 
     def load_state_dict(self, state: dict) -> None:
         self.store.load_state_dict(state["store"])
@@ -290,3 +321,4 @@ class Mapper:
         self.generator.set_state(state["generator"])
         self.keyframes_done = int(state["keyframes_done"])
         self.memory.load_state_dict(state["memory"])
+        self.final_pass_done = bool(state["final_pass_done"])

@@ -157,6 +157,7 @@ class OnlineRun:
         self.done = 0                  # training keyframes mapped (this run and the ones it resumes)
         self.wall_before = 0.0         # wall time of the runs before this one (resume) [s]
         self.journal: RunJournal | None = None
+        self.final_pass: dict | None = None
 
     def _live_mono_depth(self) -> str | None:
         """The Depth Anything kind to run live on frames without depth_anything/, or None."""
@@ -283,6 +284,7 @@ class OnlineRun:
             self._release(stream, upcoming)    # odometry runs ahead while kf is labelled
             self._keyframe(kf, source, upcoming, t_start, t_kf)
         if trav.name == "train" and self.mapper is not None:
+            self.final_pass = self.mapper.final_pass()     # --refine-steps N (none by default)
             self._checkpoint(final=True)
             save_map(self.out / "map.ply", self.mapper.store)   # the map as trained: validation never changes it
         self.journal.end_traversal(source, None if self.labels is None else self.labels.seconds.get(trav.name),
@@ -388,6 +390,7 @@ class OnlineRun:
             "train_views": self.score.to_json() if self.score is not None else None,
             "labels": {name: s.to_json() for name, s in j.label_scores.items()},
             "fusion": fusion.summary() if fusion is not None else None,
+            "final_pass": self.final_pass,
         }
 
     def _evaluate(self) -> dict:
