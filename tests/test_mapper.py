@@ -349,9 +349,10 @@ def test_map_learns_colour_and_semantics(sequence):
     zero logits, which label everything class 0). Measured on this sequence at 160x100, 30 steps
     per keyframe: PSNR 8.7 -> 14.8 dB (these first keyframes look at the hedge beyond the 6 m
     stereo limit, which only LiDAR returns seed), mIoU 0.08 -> 0.97 (sky and ground only); the
-    thresholds (+5 dB and 13.5 dB, 0.47) leave ~1.3 dB and ~0.5 of margin."""
+    thresholds (+5 dB and 13.5 dB, 0.47) leave ~1.3 dB and ~0.5 of margin. Per frame (no replay,
+    no label confidence): every step is on the keyframe scored; replay has its own tests."""
     from arborsplat_ti.mapping.seeding import seed_gaussians
-    cfg = MapperConfig(**{**TEST_CFG, "steps_per_keyframe": 30, "seed_semantics": "zero"})
+    cfg = apply_variant(MapperConfig(**{**TEST_CFG, "steps_per_keyframe": 30, "seed_semantics": "zero"}), "per-frame")
     views = list(_views(sequence, cfg, 3))
     start = Mapper(cfg)
     start.store.activate(views[0].points_world)
@@ -545,7 +546,8 @@ def test_replay_turns_spread_the_share_and_start_on_the_new_keyframe():
 
 
 def test_replay_revisits_covisible_keyframes_least_used_first_and_only_their_semantics(sequence):
-    cfg = MapperConfig(**{**TEST_CFG, "steps_per_keyframe": 6})
+    # refine_steps only keeps the keyframes' images (for the replay_geometry step below); no final pass runs
+    cfg = MapperConfig(**{**TEST_CFG, "steps_per_keyframe": 6, "refine_steps": 1})
     views = list(_views(sequence, cfg, 3))
     mapper = Mapper(cfg)
     results = [mapper.process_keyframe(v) for v in views]
@@ -567,7 +569,7 @@ def test_replay_revisits_covisible_keyframes_least_used_first_and_only_their_sem
     mapper.replay_step(replay)
     assert not torch.equal(before["means"], mapper.store.active["means"].detach())
     # no-replay: no memory is kept and every step is on the new keyframe
-    m, r = _map(sequence, apply_variant(cfg, "no-replay"), 2)
+    m, r = _map(sequence, apply_variant(dataclasses.replace(cfg, refine_steps=0), "no-replay"), 2)
     assert len(m.memory) == 0 and [x.replayed for x in r] == [0, 0]
 
 

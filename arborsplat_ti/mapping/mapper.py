@@ -91,7 +91,8 @@ class Mapper:
         self.generator = torch.Generator().manual_seed(cfg.seed)
         self.caps = cfg.class_ids(cfg.class_caps, "class_caps")
         self.floors = cfg.class_ids(cfg.class_floors, "class_floors")
-        self.memory = KeyframeMemory(cfg.replay_voxel_m, cfg.replay_min_overlap, cfg.replay_views)
+        self.memory = KeyframeMemory(cfg.replay_voxel_m, cfg.replay_min_overlap, cfg.replay_views,
+                                     keep_images=cfg.replay_geometry or cfg.refine_steps > 0)
         self.keyframes_done = 0
         self.final_pass_done = False
 
@@ -222,7 +223,8 @@ class Mapper:
             lab = view.labels.clamp_max(prob.shape[-1] - 1)
             agree = prob.gather(-1, lab[..., None])[..., 0] / prob.max(dim=-1).values
             covered = (sem.alpha >= 0.5) & (view.labels != IGNORE) & (view.labels != SKY)
-            conf = torch.where(covered, conf * (1.0 - cfg.confidence_agreement + cfg.confidence_agreement * agree), conf)
+            s = cfg.confidence_agreement
+            conf = torch.where(covered, conf * (1.0 - s + s * agree), conf)
         return conf
 
     # ------------------------------------------------------------------------------------------

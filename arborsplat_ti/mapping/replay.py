@@ -7,8 +7,10 @@ again, compactly on the host: pose and intrinsics, the photometric target and th
 confidence as uint8, the labels, the surface depth (float16; for activation) and the set of its
 points' covisibility voxels (`replay_voxel_m`, int64 keys). A keyframe is turned back into a
 `KeyframeView` (tensors on the device) only while it is replayed, so device memory holds at
-most `replay_views` of them; host memory grows by about 3.5 B per label pixel and 3 B per render
-pixel per keyframe (0.25 MB at 240x150), with no image kept in float.
+most `replay_views` of them. Host memory grows per keyframe by 4 B per label pixel (labels,
+confidence, surface: 0.14 MB at 240x150) and the covisibility keys (8 B each, a few thousand),
+plus 3 B per render pixel for the image only when colour is replayed (`replay_geometry` or the
+final pass; 0.11 MB at 240x150, 1.7 MB at 960x600).
 
 Selection (`KeyframeMemory.select`): the past keyframes sharing at least `replay_min_overlap` of
 the new keyframe's covisibility voxels, least replayed first (ties in random order from the
@@ -33,7 +35,8 @@ class StoredKeyframe:
     T_world_cam: np.ndarray          # (4, 4) float64
     K_render: np.ndarray             # (3, 3) float32
     K_label: np.ndarray              # (3, 3) float32
-    image: np.ndarray                # (H, W, 3) uint8 photometric target (sky black)
+    image: np.ndarray | None         # (H, W, 3) uint8 photometric target (sky black); None when
+                                     # nothing replays colour (semantics-only replay, no final pass)
     labels: np.ndarray | None        # (h, w) uint8 supervision labels, 255 ignore
     confidence: np.ndarray | None    # (h, w) uint8 label confidence x 255
     surface_m: np.ndarray | None     # (h, w) float16 VisibleSpace surface [m] (inf sky, 0 unknown)
@@ -52,9 +55,10 @@ def covisibility_keys(points_world: torch.Tensor, voxel_m: float) -> np.ndarray:
     return torch.unique(voxel_keys(points_world, voxel_m)).cpu().numpy()
 
 
-def store_keyframe(view: KeyframeView, confidence: torch.Tensor | None, voxel_m: float) -> StoredKeyframe:
+def store_keyframe(view: KeyframeView, confidence: torch.Tensor | None, voxel_m: float,
+                   keep_image: bool) -> StoredKeyframe:
     """What replay keeps of a mapped keyframe. confidence: (h, w) float in [0, 1] or None."""
-    image = (view.image.clamp(0, 1) * 255.0 + 0.5).to(torch.uint8).cpu().numpy()
+    image = (view.image.clamp(0, 1) * 255.0 + 0.5).to(torch.uint8).cpu().numpy() if keep_image else None
     conf = None if confidence is None else (confidence.clamp(0, 1) * 255.0 + 0.5).to(torch.uint8).cpu().numpy()
     surface = None if view.visible is None else view.visible.surface_m.cpu().numpy().astype(np.float16)
     return StoredKeyframe(view.stamp_ns, view.T_world_cam.copy(), view.K_render.cpu().numpy(),
@@ -72,8 +76,8 @@ class ReplayView:
 
 
 class KeyframeMemory:
-    def __init__(self, voxel_m: float, min_overlap: float, views: int):
-        self.voxel_m, self.min_overlap, self.views = voxel_m, min_overlap, views
+    def __init__(self, voxel_m: float, min_overlap: float, views: int, keep_images: bool):
+        self.voxel_m, self.min_overlap, self.views, self.keep_images = voxel_m, min_overlap, views, keep_images
         self.keyframes: list[StoredKeyframe] = []
 
     def __len__(self) -> int:
@@ -83,7 +87,7 @@ class KeyframeMemory:
         return sum(k.nbytes() for k in self.keyframes)
 
     def add(self, view: KeyframeView, confidence: torch.Tensor | None) -> None:
-        self.keyframes.append(store_keyframe(view, confidence, self.voxel_m))
+        self.keyframes.append(store_keyframe(view, confidence, self.voxel_m, self.keep_images))
 
     def covisible(self, points_world: torch.Tensor) -> list[int]:
         """Past keyframes sharing at least `min_overlap` of these points' covisibility voxels."""
@@ -117,7 +121,8 @@ class KeyframeMemory:
         view = KeyframeView(
             stamp_ns=k.stamp_ns, T_world_cam=k.T_world_cam, viewmat=viewmat,
             K_render=torch.as_tensor(k.K_render, **f32), K_label=K_label, width=width, height=height,
-            label_width=w, label_height=h, image=torch.from_numpy(k.image).to(**f32) / 255.0,
+            label_width=w, label_height=h,
+            image=torch.from_numpy(k.image).to(**f32) / 255.0 if k.image is not None else torch.zeros((0, 0, 3), **f32),
             labels=None if labels_np is None else torch.from_numpy(labels_np.astype(np.int64)).to(device),
             labels_np=labels_np, posterior=None, points_world=torch.zeros((0, 3), **f32),
             point_rgb=torch.zeros((0, 3), **f32), point_pixel=np.zeros((0, 2), np.int64),
