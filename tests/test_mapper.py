@@ -547,7 +547,7 @@ def test_replay_turns_spread_the_share_and_start_on_the_new_keyframe():
 
 def test_replay_revisits_covisible_keyframes_least_used_first_and_only_their_semantics(sequence):
     # refine_steps only keeps the keyframes' images (for the replay_geometry step below); no final pass runs
-    cfg = MapperConfig(**{**TEST_CFG, "steps_per_keyframe": 6, "refine_steps": 1})
+    cfg = MapperConfig(**{**TEST_CFG, "steps_per_keyframe": 6, "refine_steps": 1, "replay_share_current": 0.5})
     views = list(_views(sequence, cfg, 3))
     mapper = Mapper(cfg)
     results = [mapper.process_keyframe(v) for v in views]

@@ -88,9 +88,10 @@ class MapperConfig:
                                          # field is learned, Table IV)
 
     # ---- Optimization (Sec. III-B, eq. 4) -------------------------------------------------------
-    steps_per_keyframe: int = 40         # the "fixed N steps per keyframe" schedule (tests, CPU
-                                         # comparisons). The online schedule ("until next") runs
-                                         # until the next keyframe arrives; paper medians 9-15
+    steps_per_keyframe: int = 60         # the "fixed N steps per keyframe" schedule (tests, CPU
+                                         # comparisons): 40 on the new keyframe, 20 replaying past
+                                         # ones (replay_share_current). The online schedule ("until
+                                         # next") runs until the next keyframe arrives; paper medians 9-15
     lr_means: float = 1.6e-4             # INRIA 3DGS position lr, times spatial_lr_scale_m
     spatial_lr_scale_m: float = 5.0      # scene scale for the position lr (one orchard alley view)
     lr_log_scales: float = 5e-3
@@ -125,8 +126,12 @@ class MapperConfig:
     # ---- Multi-view consistency (issue 15; mapping/replay.py) -----------------------------------
     replay: bool = True                  # keyframe replay: past keyframes that see the new one's
                                          # surroundings are optimised again while it is mapped
-    replay_share_current: float = 0.5    # share of a keyframe's steps on the new keyframe; the
-                                         # others go to replayed ones, in turn (Gaussian-SLAM: 0.4)
+    replay_share_current: float = 2 / 3  # share of a keyframe's steps on the new keyframe; the
+                                         # others go to replayed ones, in turn (Gaussian-SLAM: 0.4).
+                                         # 2/3 with 60 steps (configs/cpu.yaml) keeps the 40 steps
+                                         # on the new keyframe of before; 0.5 with 40 steps measured
+                                         # PSNR train -3.5 dB, TV mIoU -0.02 (pear, 100 frames at
+                                         # 240x150, ground-truth poses)
     replay_views: int = 4                # at most this many past keyframes per new keyframe
     replay_voxel_m: float = 0.5          # covisibility voxels: a past keyframe is covisible when it
     replay_min_overlap: float = 0.2      # shares this share of the new keyframe's voxels
