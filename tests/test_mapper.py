@@ -352,7 +352,7 @@ def test_map_learns_colour_and_semantics(sequence):
     thresholds (+5 dB and 13.5 dB, 0.47) leave ~1.3 dB and ~0.5 of margin. Per frame (no replay,
     no label confidence): every step is on the keyframe scored; replay has its own tests."""
     from arborsplat_ti.mapping.seeding import seed_gaussians
-    cfg = apply_variant(MapperConfig(**{**TEST_CFG, "steps_per_keyframe": 30, "seed_semantics": "zero"}), "per-frame")
+    cfg = apply_variant(MapperConfig(**{**TEST_CFG, "steps_per_keyframe": 30, "seed_semantics": "zero"}), "full")
     views = list(_views(sequence, cfg, 3))
     start = Mapper(cfg)
     start.store.activate(views[0].points_world)
@@ -547,7 +547,8 @@ def test_replay_turns_spread_the_share_and_start_on_the_new_keyframe():
 
 def test_replay_revisits_covisible_keyframes_least_used_first_and_only_their_semantics(sequence):
     # refine_steps only keeps the keyframes' images (for the replay_geometry step below); no final pass runs
-    cfg = MapperConfig(**{**TEST_CFG, "steps_per_keyframe": 6, "refine_steps": 1, "replay_share_current": 0.5})
+    cfg = MapperConfig(**{**TEST_CFG, "steps_per_keyframe": 6, "refine_steps": 1, "replay": True,
+                          "replay_share_current": 0.5})
     views = list(_views(sequence, cfg, 3))
     mapper = Mapper(cfg)
     results = [mapper.process_keyframe(v) for v in views]
@@ -568,13 +569,13 @@ def test_replay_revisits_covisible_keyframes_least_used_first_and_only_their_sem
     mapper.cfg = dataclasses.replace(cfg, replay_geometry=True)
     mapper.replay_step(replay)
     assert not torch.equal(before["means"], mapper.store.active["means"].detach())
-    # no-replay: no memory is kept and every step is on the new keyframe
-    m, r = _map(sequence, apply_variant(dataclasses.replace(cfg, refine_steps=0), "no-replay"), 2)
+    # without replay ("full"): no memory is kept and every step is on the new keyframe
+    m, r = _map(sequence, apply_variant(dataclasses.replace(cfg, refine_steps=0, replay=False), "full"), 2)
     assert len(m.memory) == 0 and [x.replayed for x in r] == [0, 0]
 
 
 def test_label_confidence_follows_the_posterior_the_veto_and_the_map(sequence):
-    cfg = MapperConfig(**{**TEST_CFG, "steps_per_keyframe": 20})
+    cfg = apply_variant(MapperConfig(**{**TEST_CFG, "steps_per_keyframe": 20}), "confidence")
     view = next(_views(sequence, cfg, 1))
     vetoed = np.zeros(view.labels_np.shape, bool)
     vetoed[::3] = True                                  # the first keyframe has no plane yet, so no veto
@@ -598,7 +599,7 @@ def test_label_confidence_follows_the_posterior_the_veto_and_the_map(sequence):
     wrong = dataclasses.replace(view, labels=torch.where(covered, (labels % 5) + 1, labels))
     conf_wrong = mapper.label_confidence(wrong)
     assert float(conf_wrong[covered].mean()) < 0.5 * float(conf[covered].mean())
-    assert mapper.__class__(apply_variant(cfg, "no-confidence")).label_confidence(view) is None
+    assert mapper.__class__(dataclasses.replace(cfg, label_confidence=False)).label_confidence(view) is None
 
 
 def test_final_pass_steps_over_every_keyframe_once(sequence):

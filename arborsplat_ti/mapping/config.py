@@ -88,10 +88,9 @@ class MapperConfig:
                                          # field is learned, Table IV)
 
     # ---- Optimization (Sec. III-B, eq. 4) -------------------------------------------------------
-    steps_per_keyframe: int = 60         # the "fixed N steps per keyframe" schedule (tests, CPU
-                                         # comparisons): 40 on the new keyframe, 20 replaying past
-                                         # ones (replay_share_current). The online schedule ("until
-                                         # next") runs until the next keyframe arrives; paper medians 9-15
+    steps_per_keyframe: int = 40         # the "fixed N steps per keyframe" schedule (tests, CPU
+                                         # comparisons). The online schedule ("until next") runs
+                                         # until the next keyframe arrives; paper medians 9-15
     lr_means: float = 1.6e-4             # INRIA 3DGS position lr, times spatial_lr_scale_m
     spatial_lr_scale_m: float = 5.0      # scene scale for the position lr (one orchard alley view)
     lr_log_scales: float = 5e-3
@@ -124,14 +123,17 @@ class MapperConfig:
     class_floors: dict[str, float] = field(default_factory=dict)  # phi_c >= 0 by class name
 
     # ---- Multi-view consistency (issue 15; mapping/replay.py) -----------------------------------
-    replay: bool = True                  # keyframe replay: past keyframes that see the new one's
+    # Off by default (`--variant replay` turns on replay and label confidence): measured with 60
+    # steps per keyframe (40 on the new one) against the mapper without them at 40, TV mIoU moved
+    # -0.001 to +0.004 and HO mIoU +0.000 (demo, a pear sequence, a held-out generator seed), PSNR
+    # train +0.4-0.5 dB, for 1.5x the steps; confidence alone moved TV by -0.001.
+    replay: bool = False                 # keyframe replay: past keyframes that see the new one's
                                          # surroundings are optimised again while it is mapped
     replay_share_current: float = 2 / 3  # share of a keyframe's steps on the new keyframe; the
                                          # others go to replayed ones, in turn (Gaussian-SLAM: 0.4).
-                                         # 2/3 with 60 steps (configs/cpu.yaml) keeps the 40 steps
-                                         # on the new keyframe of before; 0.5 with 40 steps measured
-                                         # PSNR train -3.5 dB, TV mIoU -0.02 (pear, 100 frames at
-                                         # 240x150, ground-truth poses)
+                                         # 2/3 with 60 steps keeps 40 on the new keyframe; 0.5 with
+                                         # 40 steps measured PSNR train -3.5 dB, TV mIoU -0.02 (pear,
+                                         # 100 frames at 240x150, ground-truth poses)
     replay_views: int = 4                # at most this many past keyframes per new keyframe
     replay_voxel_m: float = 0.5          # covisibility voxels: a past keyframe is covisible when it
     replay_min_overlap: float = 0.2      # shares this share of the new keyframe's voxels
@@ -142,7 +144,7 @@ class MapperConfig:
     replay_min_alpha: float = 0.5        # a replayed view's pixel is supervised only where the
                                          # active set covers it (rendered opacity at least this):
                                          # elsewhere its surface is dormant and not in the render
-    label_confidence: bool = True        # weight each pixel's cross-entropy by its label's confidence
+    label_confidence: bool = False       # weight each pixel's cross-entropy by its label's confidence
     confidence_agreement: float = 0.8    # strength of the map's vote: weight x (1 - s + s p(label) /
                                          # max p) where the map so far covers the pixel (opacity >=
                                          # 0.5; before seeding, so only earlier views speak)
@@ -234,11 +236,12 @@ VARIANTS: dict[str, dict] = {
     "ground-cap": {"class_caps": {"ground": 0.15}},      # at the full budget: 15 % ground cap
     "sky-cap": {"class_caps": {"sky": 0.02}},            # reduced budgets: 2 % sky cap ...
     "floors": {"class_caps": {"sky": 0.02}, "class_floors": dict(FLOOR_SHARES)},  # ... with floors
-    "no-replay": {"replay": False},                      # issue 15: each keyframe on its own image only
-    "replay-geometry": {"replay_geometry": True},        # replayed views update geometry and colour too
-    "replay-activate": {"replay_activate": True},        # dormant Gaussians replayed views see come back
-    "no-confidence": {"label_confidence": False},        # unweighted cross-entropy
-    "per-frame": {"replay": False, "label_confidence": False},  # the mapper before issue 15
+    # issue 15 (off in "full"): run with --steps-per-keyframe 60 to keep 40 on the new keyframe
+    "replay": {"replay": True, "label_confidence": True},         # replay (semantics) + confidence
+    "replay-only": {"replay": True},                              # without the confidence weights
+    "confidence": {"label_confidence": True},                     # confidence without replay
+    "replay-geometry": {"replay": True, "label_confidence": True, "replay_geometry": True},
+    "replay-activate": {"replay": True, "label_confidence": True, "replay_activate": True},
 }
 
 
