@@ -143,16 +143,21 @@ def plot_trajectories(path: Path, trajectories: dict[str, tuple[np.ndarray, np.n
     leg = ax.legend(loc="upper left", fontsize=8)
     ax.add_artist(leg)
     ax.legend(handles=handles, loc="lower right", fontsize=7, title="semantic cloud")
+    _top_down_axes(ax, frame)
+    ax.set_title(f"Trajectories over the semantic cloud (top-down, route + {FRAME_MARGIN_M:g} m; "
+                 "squares: start, dots: end)", fontsize=10)
+    _save_figure(fig, path)
+    return frame
+
+
+def _top_down_axes(ax, frame: tuple[float, float, float, float] | None) -> None:
+    """World x / y in metres at equal scale, limited to `frame` (x0, x1, y0, y1) when given."""
     ax.set_aspect("equal")
     if frame is not None:
         ax.set_xlim(frame[0], frame[1])
         ax.set_ylim(frame[2], frame[3])
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    ax.set_title(f"Trajectories over the semantic cloud (top-down, route + {FRAME_MARGIN_M:g} m; "
-                 "squares: start, dots: end)", fontsize=10)
-    _save_figure(fig, path)
-    return frame
 
 
 def plot_row(path: Path, xyz: np.ndarray, labels: np.ndarray, direction: np.ndarray, offset: float,
@@ -201,12 +206,7 @@ def plot_inventory(path: Path, tables: dict, frame: tuple[float, float, float, f
         ax.annotate(str(i), (x, y), xytext=(4, 4), textcoords="offset points", fontsize=7, color="darkgreen")
     for i, x, y in zip(posts["post_id"], posts["x"], posts["y"]):
         ax.annotate(f"P{i}", (x, y), xytext=(4, -9), textcoords="offset points", fontsize=7, color="royalblue")
-    ax.set_aspect("equal")
-    if frame is not None:
-        ax.set_xlim(frame[0], frame[1])
-        ax.set_ylim(frame[2], frame[3])
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
+    _top_down_axes(ax, frame)
     ax.legend(loc="upper left", fontsize=8)
     ax.set_title("Inventory (top-down): tree ids as in inventory/trees.csv, posts P<id> as in posts.csv", fontsize=10)
     _save_figure(fig, path)
