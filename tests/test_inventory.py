@@ -226,3 +226,19 @@ def test_inventory_in_the_rerun_recording(tmp_path):
     res = subprocess.run([str(Path(sys.executable).with_name("rerun")), "rrd", "verify", str(tmp_path / "run.rrd")],
                          capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
+
+
+def test_trunk_diameter_from_a_ring_and_none_from_a_flat_arc():
+    from arborsplat_ti.inventory.build import TRUNK_DIAMETER_HEIGHT_M, _trunk_diameter
+
+    foot = np.array([1.0, 2.0, 0.0])
+    z = np.full(40, TRUNK_DIAMETER_HEIGHT_M)
+    a = np.linspace(0, 2 * np.pi, 40, endpoint=False)
+    ring = np.column_stack([foot[0] + 0.06 * np.cos(a), foot[1] + 0.06 * np.sin(a), z])
+    trunk = lambda pts: LabelledPoints(pts, np.full(len(pts), TRUNK, np.uint8), 0.02)  # noqa: E731
+    assert _trunk_diameter(trunk(ring), foot) == pytest.approx(0.12, abs=1e-6)
+    # one side of a trunk seen through noise: points within 0.2 m of a nearly straight line fit a
+    # circle metres wide, which no window of 0.25 m around the axis can support
+    x = np.linspace(-0.2, 0.2, 40)
+    flat = np.column_stack([foot[0] + x, foot[1] + 0.05 + 0.002 * np.cos(x * 40), z])
+    assert np.isnan(_trunk_diameter(trunk(flat), foot))

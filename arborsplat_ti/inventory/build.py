@@ -35,6 +35,8 @@ from ..geometry import hull_volume
 from .config import InventoryConfig
 from .geometry import GroundModel, circle_diameter, cluster_members, dbscan, row_direction, rows_of
 
+TRUNK_AXIS_WINDOW_M = 0.25    # trunk points this close to the axis fix its diameter (orchard trunks < 0.5 m)
+
 
 @dataclass
 class LabelledPoints:
@@ -193,13 +195,15 @@ def trunk_centre(points: np.ndarray, viewpoints: np.ndarray, cfg: InventoryConfi
 
 def _trunk_diameter(fine: LabelledPoints | None, foot: np.ndarray) -> float:
     """Trunk diameter [m] at TRUNK_DIAMETER_HEIGHT_M: a circle through the fine trunk points within
-    0.1 m of that height and 0.25 m of the axis; NaN without fine points there."""
+    0.1 m of that height and TRUNK_AXIS_WINDOW_M of the axis; NaN without fine points there, or
+    when the circle is wider than that window (an arc seen from one side, too flat to fix it)."""
     if fine is None:
         return float("nan")
     pts = fine.of(TRUNK)
     near = ((np.abs(pts[:, 2] - foot[2] - TRUNK_DIAMETER_HEIGHT_M) <= 0.1)
-            & (np.linalg.norm(pts[:, :2] - foot[:2], axis=1) <= 0.25))
-    return circle_diameter(pts[near, :2])
+            & (np.linalg.norm(pts[:, :2] - foot[:2], axis=1) <= TRUNK_AXIS_WINDOW_M))
+    d = circle_diameter(pts[near, :2])
+    return d if d <= 2.0 * TRUNK_AXIS_WINDOW_M else float("nan")
 
 
 def _crowns(cloud: LabelledPoints, feet: np.ndarray, cfg: InventoryConfig) -> dict[str, np.ndarray]:
