@@ -115,8 +115,9 @@ def _run_arguments(p: argparse.ArgumentParser, study: str) -> None:
 
 
 def deterministic(cfg):
-    """The deterministic mode: Taichi's atomics and KISS-ICP's TBB reductions sum floats in thread
-    order, so both run on one thread unless the config says otherwise."""
+    """The deterministic mode: Taichi's atomics and the registration's parallel reductions
+    (small_gicp's OpenMP, KISS-ICP's TBB) sum floats in thread order, so both run on one thread
+    unless the config says otherwise."""
     os.environ.setdefault("TI_CPU_MAX_NUM_THREADS", "1")
     if cfg.odometry.max_num_threads == 0:
         cfg = replace(cfg, odometry=replace(cfg.odometry, max_num_threads=1))
