@@ -28,6 +28,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from ..run import RunError
+
 FRAMES_PER_M = 10          # 10 Hz camera at 1 m/s
 PAGE_KB = 4
 
@@ -91,7 +93,9 @@ def _map(seq: Path, run: Path, overrides: list[str]) -> dict:
             time.sleep(0.5)
         if proc.returncode != 0:
             err.seek(0)
-            raise RuntimeError(f"the mapping run failed (exit {proc.returncode}): {err.read().strip()[-2000:]}")
+            lines = [ln for ln in err.read().splitlines() if ln.strip()]
+            raise RunError(f"{seq}: the mapping run failed (exit {proc.returncode}): "
+                           f"{lines[-1].strip() if lines else 'no message'}")
     return {"wall_s": time.perf_counter() - t0, "peak_rss_mb": hwm / 1024, "peak_tree_rss_mb": tree / 1024}
 
 

@@ -31,8 +31,8 @@ semantic logits change only while their Gaussian is active and visible (paper Se
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from collections.abc import Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
