@@ -281,7 +281,10 @@ def _experiments_arguments(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("study", choices=["ablations", "presets"])
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--repeats", type=int, default=1)
+    p.add_argument("--repeats", type=int, default=1, help="runs per row (mapper seeds 0..N-1)")
+    p.add_argument("--variant-repeats", type=int, default=None,
+                   help="ablations: runs per variant other than the full system (default --repeats; the "
+                        "full system's repeats alone give the noise floor, as in the paper's Table IV)")
     p.add_argument("--config", type=Path, default=None, help="run config (default configs/cpu.yaml)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--steps-per-keyframe", type=int, default=None)
@@ -311,12 +314,15 @@ def _experiments(a) -> None:
 
     if a.repeats < 1:
         raise ValueError(f"--repeats must be at least 1, got {a.repeats}")
+    if a.variant_repeats is not None and a.variant_repeats < 1:
+        raise ValueError(f"--variant-repeats must be at least 1, got {a.variant_repeats}")
     cfg = deterministic(load_run_config(a.config if a.config is not None else DEFAULT_CONFIG, list(a.set)))
     # with Ray each worker starts its own backend; the driver only plans and tabulates
     device = "cpu" if a.ray is not None else str(select_backend(a.arch).device)
     opts = RunOptions(steps_per_keyframe=a.steps_per_keyframe or cfg.mapper.steps_per_keyframe, device=device)
     runner = StudyRunner(a.ray, a.cpus_per_run, a.gpus_per_run, a.arch)
-    result = run_experiments(a.out, a.study, cfg, opts, repeats=a.repeats, data_root=a.data_root, frames=a.frames,
+    result = run_experiments(a.out, a.study, cfg, opts, repeats=a.repeats, variant_repeats=a.variant_repeats,
+                             data_root=a.data_root, frames=a.frames,
                              val_frames=a.val_frames, width=a.width, height=a.height, variants=tuple(a.variants),
                              presets=tuple(a.presets), runner=runner)
     print(result.table)

@@ -2,6 +2,7 @@
 six presets (Table II columns), with repeats, written as markdown tables.
 
     run_experiments(out, "ablations", cfg, opts, repeats=3)   # pear harvesting: full and each variant
+    run_experiments(out, "ablations", cfg, opts, repeats=3, variant_repeats=1)  # only the full system 3x
     run_experiments(out, "presets", cfg, opts, repeats=1)     # the six species x stage sequences
 
 Sequences are generated once per preset under `data_root` (`frames`, `val_frames`, `width`,
@@ -150,8 +151,11 @@ def preset_table(by_preset: dict[str, list[RunResult]]) -> str:
 
 
 def plan_study(out: Path, study: str, repeats: int, data_root: Path, frames: int, val_frames: int, width: int,
-               height: int, variants: tuple[str, ...], presets: tuple[str, ...]) -> list[PlannedRun]:
-    """Every run of the study, in table order; generates the sequences it needs (once, shared by path)."""
+               height: int, variants: tuple[str, ...], presets: tuple[str, ...],
+               variant_repeats: int | None = None) -> list[PlannedRun]:
+    """Every run of the study, in table order; generates the sequences it needs (once, shared by path).
+    Each row runs `repeats` times, an ablation variant other than the full system `variant_repeats`
+    times (default `repeats`)."""
     if study == "ablations":
         rows = [("pear_harvesting", v) for v in variants]
     elif study == "presets":
@@ -159,8 +163,11 @@ def plan_study(out: Path, study: str, repeats: int, data_root: Path, frames: int
     else:
         raise ValueError(f"study must be 'ablations' or 'presets', got {study!r}")
     sequences = {p: ensure_sequence(data_root, p, frames, val_frames, width, height) for p in dict.fromkeys(p for p, _ in rows)}
+    def runs_of(variant: str) -> int:
+        return repeats if variant == "full" or variant_repeats is None else variant_repeats
+
     return [PlannedRun(v if study == "ablations" else p, p, v, k, sequences[p], out / study / p / v / f"seed{k}")
-            for p, v in rows for k in range(repeats)]
+            for p, v in rows for k in range(runs_of(v))]
 
 
 def _results(planned: list[PlannedRun]) -> dict[str, list[RunResult]]:
@@ -183,6 +190,7 @@ class StudyResult:
 
 
 def run_experiments(out, study: str, cfg: RunConfig, opts: RunOptions, *, repeats: int = 1,
+                    variant_repeats: int | None = None,
                     data_root=Path("data/experiments"), frames: int = 150, val_frames: int = 75,
                     width: int = 480, height: int = 300, variants: tuple[str, ...] = ABLATIONS,
                     presets: tuple[str, ...] = tuple(PRESETS), runner: StudyRunner | None = None,
@@ -196,14 +204,18 @@ def run_experiments(out, study: str, cfg: RunConfig, opts: RunOptions, *, repeat
     runner = runner or StudyRunner()
     if runner.ray_address is not None:
         require_ray()                  # before any sequence is generated
-    planned = plan_study(out, study, repeats, Path(data_root), frames, val_frames, width, height, variants, presets)
+    planned = plan_study(out, study, repeats, Path(data_root), frames, val_frames, width, height, variants, presets,
+                         variant_repeats)
     summary = run_study(planned, cfg, opts, runner, log)
     by_row = _results(planned)
     if study == "ablations":
         table, title = ablation_table(by_row), "Ablations (paper Table IV) on pear harvesting"
     else:
         table, title = preset_table(by_row), "Full-route results per preset (paper Table II columns)"
-    text = (f"# {title}\n\n{repeats} repeat(s) per row (mapper seeds 0..{repeats - 1}), "
+    runs = f"{repeats} repeat(s) per row (mapper seeds 0..{repeats - 1})"
+    if study == "ablations" and variant_repeats is not None and variant_repeats != repeats:
+        runs = f"the full system {repeats} time(s), each variant {variant_repeats} (mapper seeds from 0)"
+    text = (f"# {title}\n\n{runs}, "
             f"{opts.steps_per_keyframe} steps per keyframe, sequences {frames}+{val_frames} frames at "
             f"{width}x{height}.\n\n{table}\n\n{LEGEND}\n")
     out.mkdir(parents=True, exist_ok=True)
