@@ -17,7 +17,7 @@ from arborsplat_ti import study
 from arborsplat_ti.classes import CLASS_NAMES
 from arborsplat_ti.cli import main
 from arborsplat_ti.evaluation.frames import FrameRecords, frame_group
-from arborsplat_ti.experiments import RunResult, ablation_table, preset_table
+from arborsplat_ti.experiments import RunResult, ablation_table, plan_study, preset_table
 from arborsplat_ti.run import RunError
 from arborsplat_ti.study import PlannedRun, StudyRunner
 from conftest import TINY
@@ -51,6 +51,20 @@ def test_ablation_table_rows_are_changes_from_the_full_mean():
     assert nhp[1:3] == ["-0.050*", "-0.120*"] and nhp[6] == "+0.100"   # 0.1 dB < 3 x 0.71 dB
     nsl = _row(table, "no-sem-loss")
     assert nsl[1:6] == ["—"] * 5 and nsl[6] == "+1.000"
+
+
+def test_an_ablation_plan_repeats_the_full_system_for_its_noise_floor(tiny, tmp_path):
+    data = tmp_path / "data"
+    data.mkdir()
+    size = dict(frames=TINY["frames"], val_frames=TINY["val_frames"], width=TINY["width"], height=TINY["height"])
+    (data / "pear_harvesting_{frames}x{val_frames}_{width}x{height}".format(**size)).symlink_to(tiny)
+    variants = ("full", "no-height-prior", "ns")
+    plan = plan_study(tmp_path / "out", "ablations", 3, data, *size.values(), variants, (), variant_repeats=1)
+    assert [(r.row, r.seed) for r in plan] == [("full", 0), ("full", 1), ("full", 2), ("no-height-prior", 0),
+                                                ("ns", 0)]
+    assert plan[1].run_dir == tmp_path / "out/ablations/pear_harvesting/full/seed1"
+    every = plan_study(tmp_path / "out", "ablations", 2, data, *size.values(), variants, ())
+    assert [r.seed for r in every] == [0, 1] * 3
 
 
 def test_preset_table_means_over_repeats():

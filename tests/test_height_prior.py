@@ -325,17 +325,21 @@ def test_bad_scores_are_rejected(tmp_path):
 PRESETS = ("apple_dormancy", "apple_flowering", "apple_harvesting",
            "pear_dormancy", "pear_flowering", "pear_harvesting")
 # 110 frames reach the turn and the way back along the second alley, where the forward camera
-# sees the rows (the first leg of a short route looks at the row ends and the headland).
+# sees the rows (the first leg of a short route looks at the row ends and the headland). The label
+# study runs on ground-truth poses and reads no LiDAR, so a 16-beam LiDAR (a quarter of the
+# generator's time per frame goes to ray casting 64 beams) changes nothing it measures.
 SIM = dict(frames=110, val_frames=2, seed=1, width=160, height=100)
+SIM_OPTIONS = dict(lidar_beams=16)
 
 
 @pytest.fixture(scope="module")
 def orchards(tmp_path_factory):
     from arborsplat_ti.sim.generate import generate
+    from arborsplat_ti.sim.options import SimOptions
 
     root = tmp_path_factory.mktemp("orchards")
     for preset in PRESETS:
-        generate(preset, root / preset, progress=False, **SIM)
+        generate(preset, root / preset, progress=False, options=SimOptions(**SIM_OPTIONS), **SIM)
     return root
 
 
