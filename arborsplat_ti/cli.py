@@ -386,6 +386,9 @@ def _make_orchard_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--min-leg", type=float, default=LEG_MIN_M,
                    help="shortest first leg [m] (default %(default)s: 70 frames hold the whole U-turn; "
                         "8: every frame of a short sequence looks down an alley)")
+    p.add_argument("--alleys", type=int, default=2,
+                   help="alleys the train route drives (default 2: out and back; more: a serpentine with "
+                        "turns at both row ends, for long routes)")
     p.add_argument("--overwrite", action="store_true", help="replace a simulated sequence already in --out")
     p.add_argument("--jobs", type=int, default=min(2, len(os.sched_getaffinity(0))),
                    help="worker processes (default: 2, or 1 on a single core); the output does not depend on it")
@@ -398,6 +401,7 @@ def _make_orchard_arguments(p: argparse.ArgumentParser) -> None:
 
 def _make_orchard(a) -> None:
     from .sim.generate import demo_path, generate, summary_text
+    from .sim.options import SimOptions
     from .sim.presets import DEMO
 
     if a.demo:
@@ -409,7 +413,7 @@ def _make_orchard(a) -> None:
             raise ValueError("--preset is required (or --demo)")
         s = generate(a.preset, a.out, frames=a.frames, val_frames=a.val_frames, seed=a.seed, width=a.width,
                      height=a.height, overwrite=a.overwrite, progress=not a.no_progress, jobs=a.jobs,
-                     min_leg_m=a.min_leg)
+                     min_leg_m=a.min_leg, options=SimOptions(alleys=a.alleys))
     print(json.dumps(s, indent=2) if a.json else summary_text(s))
 
 

@@ -142,6 +142,35 @@ def test_route_turns_and_val_differs():
         assert np.all(T[:, 0, 3] <= lay.turn_x + lay.turn_radius_m + 0.2)  # never beyond the headland
 
 
+def test_a_serpentine_route_drives_every_alley_between_the_rows():
+    pear = get_preset("pear_harvesting").species
+    frames = 1200                                   # 120 m over four alleys
+    lay = plan_layout(pear, frames, alleys=4)
+    assert len(lay.rows_y) == 7 and len(lay.alley_y) == 4
+    T = Trajectory(train_route(lay), Terrain(lay, 0), 0).poses(np.arange(frames + 1) * 0.1)
+    x, y = T[:, 0, 3], T[:, 1, 3]
+    step = np.linalg.norm(np.diff(T[:, :2, 3], axis=0), axis=1)
+    assert 0.9 < step.mean() / 0.1 < 1.1 and step.max() < 0.13          # no jump where segments join
+    # inside the rows the robot is in an alley, never on a row line, and visits the alleys in order
+    in_rows = (x > lay.x_start) & (x < lay.x_end)
+    alley = np.argmin(np.abs(y[:, None] - np.asarray(lay.alley_y)[None]), axis=1)
+    assert np.all(np.abs(y[in_rows] - np.asarray(lay.alley_y)[alley[in_rows]]) < 0.3)
+    visits = alley[in_rows][np.r_[True, np.diff(alley[in_rows]) != 0]]
+    assert visits.tolist() == [0, 1, 2, 3]
+    # it turns around the row ends at both ends: left at the far end, right at the start, left again
+    yaw = np.unwrap(np.arctan2(T[:, 1, 0], T[:, 0, 0]))
+    assert yaw[-1] - yaw[0] == pytest.approx(np.pi, abs=0.3) and yaw.min() > -0.3 and yaw.max() < np.pi + 0.3
+    west, east = lay.route_x_range
+    assert x.min() == pytest.approx(west, abs=0.2) and x.max() == pytest.approx(east, abs=0.2)
+    assert lay.hedge[0] < west and east < lay.hedge[1]
+    # the middle alleys are driven along the whole row, the last as far as the first leg
+    assert x[-1] == pytest.approx(0.0, abs=1.0)
+    # a generated serpentine: six rows of trees, the route turning around the rows' start
+    world = SimWorld.lidar_only("pear_dormancy", 300, 2, options=SimOptions(alleys=3))
+    assert sorted(set(world.orchard.truth.tree_row)) == list(range(6))
+    assert world.layout.route_x_range[0] < world.layout.x_start
+
+
 def test_default_options_are_the_presets():
     preset = get_preset("pear_harvesting")
     assert SimOptions().changed() == {} and SimOptions().apply(preset) is preset

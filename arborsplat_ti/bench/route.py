@@ -1,12 +1,14 @@
 """Long routes: peak memory and time per keyframe along a generated route of L metres.
 
-    python tools/bench.py route --length-m 60 [--width 240] [--height 150] [--cache DIR]
+    python tools/bench.py route --length-m 60 [--alleys N] [--width 240] [--height 150] [--cache DIR]
 
-Generates pear harvesting with a training traversal of L m at 1 m/s (10 L frames: the generator's
-route runs down one alley, U-turns and comes back along the next) and 10 validation frames, once
-per (length, size) under --cache, then maps it with ground-truth poses (`arborsplat map SEQ --out
-RUN --poses ground-truth`, the full run with labels and fusion) in a child process while this one
-reads /proc every 0.5 s. Reports, as JSON:
+Generates pear harvesting with a training traversal of L m at 1 m/s (10 L frames) over N alleys
+(default: one per ~55 m of route, at least 2: out along one alley and back along the next; more: a
+serpentine with turns at both row ends, sim/layout.py, so the rows stay ~50 m long however long the
+route) and 10 validation frames, once per (length, alleys, size) under --cache, then maps it with
+ground-truth poses (`arborsplat map SEQ --out RUN --poses ground-truth`, the full run with labels
+and fusion) in a child process while this one reads /proc every 0.5 s. The generator writes each
+frame as it renders it, so a long sequence never sits in memory. Reports, as JSON:
 - peak resident memory of the mapping process (its VmHWM) and of its whole process tree (the sum
   over the run, its label and fusion workers, sampled);
 - time per keyframe (the run's main-thread wall time per training keyframe, run.json
@@ -31,11 +33,14 @@ from pathlib import Path
 from ..run import RunError
 
 FRAMES_PER_M = 10          # 10 Hz camera at 1 m/s
+ALLEY_M = 55.0             # route per alley of the default serpentine
 PAGE_KB = 4
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--length-m", type=float, required=True, help="length of the training route [m]")
+    p.add_argument("--alleys", type=int, default=None,
+                   help=f"alleys the route drives (default: length / {ALLEY_M:g} m, at least 2)")
     p.add_argument("--width", type=int, default=240, help="image width of the generated sequence")
     p.add_argument("--height", type=int, default=150)
     p.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "arborsplat_route",
@@ -44,14 +49,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="configuration override passed to the run (repeatable)")
 
 
-def _sequence(args) -> Path:
+def alleys_for(length_m: float) -> int:
+    return max(2, int(round(length_m / ALLEY_M)))
+
+
+def _sequence(args, alleys: int) -> Path:
     from ..sim.generate import generate
+    from ..sim.options import SimOptions
 
     frames = int(round(args.length_m * FRAMES_PER_M))
-    seq = args.cache / f"pear_harvesting_{frames}f_{args.width}x{args.height}"
+    serpentine = f"_{alleys}alleys" if alleys > 2 else ""
+    seq = args.cache / f"pear_harvesting_{frames}f{serpentine}_{args.width}x{args.height}"
     if not (seq / "sequence.yaml").is_file() or "complete: false" in (seq / "sequence.yaml").read_text():
         generate("pear_harvesting", seq, frames=frames, val_frames=10, width=args.width, height=args.height,
-                 overwrite=True, progress=False, jobs=2)
+                 overwrite=True, progress=False, jobs=2, options=SimOptions(alleys=alleys))
     return seq
 
 
@@ -118,7 +129,10 @@ def _dormant(summary: dict) -> dict:
 def run(args) -> dict:
     if not args.length_m > 0:
         raise ValueError(f"--length-m must be positive, got {args.length_m}")
-    seq = _sequence(args)
+    alleys = args.alleys if args.alleys is not None else alleys_for(args.length_m)
+    if alleys < 2:
+        raise ValueError(f"--alleys must be at least 2, got {alleys}")
+    seq = _sequence(args, alleys)
     with tempfile.TemporaryDirectory(prefix="bench_route_") as tmp:
         run_dir = Path(tmp) / "run"
         proc = _map(seq, run_dir, args.set)
@@ -127,7 +141,7 @@ def run(args) -> dict:
         seconds = [e["main_s"] for e in info["train_views"]["extra"][1:]]
         dormant = _dormant(info["dormant"])
     return {
-        "benchmark": "route", "length_m": args.length_m, "sequence": str(seq), "size": [args.width, args.height],
+        "benchmark": "route", "length_m": args.length_m, "alleys": alleys, "sequence": str(seq), "size": [args.width, args.height],
         "overrides": args.set, "keyframes": metrics["n_keyframes_train"], "n_gaussians": metrics["n_gaussians"],
         "max_active": metrics["max_active_gaussians"], **proc, **_tenths(seconds), "dormant": dormant,
         "psnr_train_db": metrics["psnr_train_db"], "miou_tv": metrics["miou_tv"],

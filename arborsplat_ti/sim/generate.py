@@ -223,7 +223,7 @@ class SimWorld(LidarWorld):
         self.seed = cfg.seed
         self.preset = cfg.options.apply(get_preset(cfg.preset))
         self.layout = plan_layout(self.preset.species, cfg.frames, cfg.min_leg_m, cfg.options.speed_mps,
-                                  cfg.options.turn_radius_m)
+                                  cfg.options.turn_radius_m, cfg.options.alleys)
         self.orchard = build_orchard(self.preset, self.layout, cfg.seed)
         self.orchard.threads = threads
         self.calib = make_calibration(cfg.width, cfg.height)

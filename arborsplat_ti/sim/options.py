@@ -6,6 +6,8 @@
 - Rows: `row_spacing_m` (default: the species'), which also moves the alleys and the U-turn.
 - Driving: `speed_mps` (nominal, both traversals) and `turn_radius_m` of the U-turn's arcs
   (default and at most half the row spacing; smaller: quarter arc, straight, quarter arc).
+- Route: `alleys` the train traversal drives (default 2: out along one, back along the next; more:
+  a serpentine over that many alleys with turns at both row ends, for long routes; sim/layout.py).
 - Trees: `crown="ellipsoid"` draws each crown as one rough blob on the trunk (as simpler orchard
   simulators do) with `crown_roughness_m` of surface relief, instead of branches and leaves.
 """
@@ -27,6 +29,7 @@ class SimOptions:
     row_spacing_m: float | None = None
     speed_mps: float = SPEED_MPS
     turn_radius_m: float | None = None
+    alleys: int = 2
     crown: str = "branches"
     crown_roughness_m: float = 0.15
 

@@ -213,7 +213,8 @@ def _axis_nodes(lo: float, hi: float, core: tuple[float, float], mid_margin: flo
 def _add_ground(b: M.MeshBuilder, lay: Layout, terrain: Terrain, preset: Preset, seed: int) -> None:
     tl = lay.treeline
     ext = 2.0
-    xcore = (lay.x_start - 3.0, lay.turn_x + lay.turn_radius_m + 3.0)
+    west, east = lay.route_x_range
+    xcore = (min(lay.x_start, west) - 3.0, east + 3.0)
     ycore = (lay.rows_y[0] - 2.0, lay.rows_y[-1] + 2.0)
     mid = (lay.hedge[1] - xcore[1]) + 0.5
     x, sx = _axis_nodes(tl[0] - ext, tl[1] + ext, xcore, mid)

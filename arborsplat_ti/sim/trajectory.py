@@ -1,4 +1,5 @@
-"""Robot motion: alley -> U-turn at the row end -> next alley, at about 1 m/s with small wobble.
+"""Robot motion: alley -> U-turn at the row end -> next alley (-> U-turn at the other end -> ...,
+over the layout's alleys), at about 1 m/s with small wobble.
 
 A route is a chain of straight and circular segments in the ground plane. Along it the robot
 drives at 1 m/s (±3 % slow speed variation), with a lateral wobble (6 cm over ~7 m plus 2.5 cm over
@@ -62,26 +63,39 @@ class Route:
         return x, y, th
 
 
-def u_turn(x: float, y: float, gap: float, r: float, side: float) -> list[Segment]:
-    """Segments of a U-turn from (x, y) heading +x to (x, y + side * gap) heading -x (side +1: a
-    left turn): one half circle when r = gap / 2, else quarter arc, straight, quarter arc."""
+def u_turn(x: float, y: float, gap: float, r: float, side: float, heading: float = 0.0) -> list[Segment]:
+    """Segments of a U-turn from (x, y) heading `heading` to the point `gap` to its side (side +1: to
+    the left, a left turn), heading back: one half circle when r = gap / 2, else quarter arc,
+    straight, quarter arc."""
     c = side / r
     if 2.0 * r == gap:
-        return [Segment(x, y, 0.0, math.pi * r, c)]
-    return [Segment(x, y, 0.0, 0.5 * math.pi * r, c),
-            Segment(x + r, y + side * r, side * 0.5 * math.pi, gap - 2.0 * r, 0.0),
-            Segment(x + r, y + side * (gap - r), side * 0.5 * math.pi, 0.5 * math.pi * r, c)]
+        return [Segment(x, y, heading, math.pi * r, c)]
+    fx, fy = math.cos(heading), math.sin(heading)        # forward
+    lx, ly = -fy, fx                                     # left
+    return [Segment(x, y, heading, 0.5 * math.pi * r, c),
+            Segment(x + r * fx + side * r * lx, y + r * fy + side * r * ly, heading + side * 0.5 * math.pi,
+                    gap - 2.0 * r, 0.0),
+            Segment(x + r * fx + side * (gap - r) * lx, y + r * fy + side * (gap - r) * ly,
+                    heading + side * 0.5 * math.pi, 0.5 * math.pi * r, c)]
 
 
 def train_route(layout: Layout) -> Route:
+    """Alley A in +x from x = 0 to the row end, a left U-turn into alley B, and on over the layout's
+    alleys: each further alley driven along the whole row, turning around the row ends at both ends
+    (always towards the next alley, +y); the last one straight on past the end of the traversal."""
     r, gap = layout.turn_radius_m, layout.turn_gap_m
-    ya, _ = layout.alley_y
-    leg = layout.leg_m
-    return Route([
-        Segment(0.0, ya, 0.0, leg, 0.0),
-        *u_turn(leg, ya, gap, r, 1.0),
-        Segment(leg, ya + gap, math.pi, leg + 20.0, 0.0),
-    ])
+    alleys = layout.alley_y
+    east, west = layout.turn_x, layout.west_turn_x
+    segments = [Segment(0.0, alleys[0], 0.0, layout.leg_m, 0.0)]
+    for k in range(1, len(alleys)):
+        eastwards = k % 2 == 0          # the heading along alley k
+        end = west if eastwards else east
+        heading = math.pi if eastwards else 0.0
+        segments += u_turn(end, alleys[k - 1], gap, r, -1.0 if eastwards else 1.0, heading)
+        last = k == len(alleys) - 1
+        length = layout.leg_m + 20.0 if last else east - west
+        segments.append(Segment(end, alleys[k], 0.0 if eastwards else math.pi, length, 0.0))
+    return Route(segments)
 
 
 def val_route(layout: Layout, frames: int, rate_hz: float) -> Route:
