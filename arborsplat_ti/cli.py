@@ -580,7 +580,7 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 130
     except (DatasetError, ConfigError, ModelUnavailable, RunError, RunFolderBusy, LabelWorkerError,
-            FusionHelperError, CheckpointMismatch, FileNotFoundError, ValueError) as exc:
+            FusionHelperError, CheckpointMismatch, FileNotFoundError, FileExistsError, ValueError) as exc:
         kept = f"\nwhat was done is kept in {out}" if out is not None and Path(out).is_dir() else ""
         print(f"error: {exc}{kept}", file=sys.stderr)
         return 2

@@ -112,6 +112,11 @@ def test_refuses_to_overwrite(tmp_path):
     with pytest.raises(FileExistsError):
         generate("pear_dormancy", tmp_path / "x", frames=4, width=160, height=100, overwrite=True, progress=False)
     assert (tmp_path / "x" / "notes.txt").read_text() == "mine"
+    # a route that cannot be laid out fails before anything is written
+    for bad, match in ((SimOptions(alleys=1), "alleys"), (SimOptions(turn_radius_m=5.0), "turn radius")):
+        with pytest.raises(ValueError, match=match):
+            generate("pear_dormancy", tmp_path / "y", frames=4, width=160, height=100, progress=False, options=bad)
+        assert not (tmp_path / "y").exists()
 
 
 def test_route_turns_and_val_differs():

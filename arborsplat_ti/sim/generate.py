@@ -199,6 +199,13 @@ class _Config:
     options: SimOptions = SimOptions()
 
 
+def _plan(cfg: _Config) -> tuple[Preset, Layout]:
+    """The preset with the config's options, and the orchard's layout for its route."""
+    preset = cfg.options.apply(get_preset(cfg.preset))
+    return preset, plan_layout(preset.species, cfg.frames, cfg.min_leg_m, cfg.options.speed_mps,
+                               cfg.options.turn_radius_m, cfg.options.alleys)
+
+
 class LidarWorld:
     """Scans of simulated traversals; a subclass sets `traversals`, `lidar` (LidarSimulator), `seed`."""
 
@@ -221,9 +228,7 @@ class SimWorld(LidarWorld):
     def __init__(self, cfg: _Config, threads: int = 0):
         self.cfg = cfg
         self.seed = cfg.seed
-        self.preset = cfg.options.apply(get_preset(cfg.preset))
-        self.layout = plan_layout(self.preset.species, cfg.frames, cfg.min_leg_m, cfg.options.speed_mps,
-                                  cfg.options.turn_radius_m, cfg.options.alleys)
+        self.preset, self.layout = _plan(cfg)
         self.orchard = build_orchard(self.preset, self.layout, cfg.seed)
         self.orchard.threads = threads
         self.calib = make_calibration(cfg.width, cfg.height)
@@ -333,11 +338,12 @@ def generate(preset: str | Preset, out, frames: int = 300, val_frames: int | Non
     val_frames = max(MIN_FRAMES, frames // 2) if val_frames is None else int(val_frames)
     _check_arguments(frames, val_frames, width, height, jobs)
     out = Path(out)
+    cfg = _Config(preset.name, str(out), int(frames), int(val_frames), int(seed), int(width), int(height),
+                  float(min_leg_m), options)
+    _plan(cfg)                         # bad route options fail here, before anything is written
     _prepare_output(out, overwrite)
     # written first as incomplete, so that an interrupted run leaves no sequence that looks whole
     F.write_yaml(out / "sequence.yaml", {**_identity(preset, seed), "complete": False})
-    cfg = _Config(preset.name, str(out), int(frames), int(val_frames), int(seed), int(width), int(height),
-                  float(min_leg_m), options)
     stats = {"train": _Stats(), "val": _Stats()}
     ctx, t_built = _simulate(cfg, jobs, stats, progress)
     for t in ctx.traversals:
