@@ -113,8 +113,9 @@ def evaluate_run(run_dir, device: str = "cpu", sequence: Sequence | None = None)
     trajectories = _trajectory_metrics(run, seq, metrics)
     groups: dict[str, FrameGroup] = {}
     _training_view_metrics(info.get("train_views"), metrics, groups)
-    _multiview_metrics(run, seq, info["config"], metrics)
-    views = _map_metrics(run, seq, info["config"], device, metrics, groups)
+    mcfg = update(MapperConfig(), info["config"]["mapper"], "mapper.")    # the run's mapper config, as run
+    _multiview_metrics(run, seq, mcfg, metrics)
+    views = _map_metrics(run, seq, mcfg, int(info["config"].get("sample_views", 3)), device, metrics, groups)
     cloud = _cloud_metrics(run, seq, info, metrics, groups)
     inventory_scores, inventory = inventory_metrics(run, seq)
     metrics.update(inventory_scores)
@@ -193,10 +194,9 @@ def _training_view_metrics(tv: dict | None, metrics: dict, groups: dict[str, Fra
     })
 
 
-def _multiview_metrics(run: Path, seq: Sequence, cfg: dict, metrics: dict) -> None:
+def _multiview_metrics(run: Path, seq: Sequence, mcfg: MapperConfig, metrics: dict) -> None:
     """miou_tv_supervision and miou_tv_multiview_vote (per class: iou_tv_*); null without ground
     truth or labels."""
-    mcfg = update(MapperConfig(), cfg["mapper"], "mapper.")
     views = training_vote_views(run, seq.train, (mcfg.label_width, mcfg.label_height))
     score = score_vote(views) if views else None
     for key, cm in (("supervision", None if score is None else score.supervision),
@@ -206,12 +206,11 @@ def _multiview_metrics(run: Path, seq: Sequence, cfg: dict, metrics: dict) -> No
     metrics["multiview_vote_views_per_pixel"] = None if score is None else round(score.mean_views, 3)
 
 
-def _map_metrics(run: Path, seq: Sequence, cfg: dict, device: str, metrics: dict,
+def _map_metrics(run: Path, seq: Sequence, mcfg: MapperConfig, sample_views: int, device: str, metrics: dict,
                  groups: dict[str, FrameGroup]) -> list[SampleView]:
     """Held-out frames rendered from map.ply (the validation keyframes at their estimated poses,
-    never optimised; their records go to groups["ho"]) and the report's sample views; returns the
-    sample views."""
-    mcfg = update(MapperConfig(), cfg["mapper"], "mapper.")   # the run's mapper config, as run
+    never optimised; their records go to groups["ho"]) and the report's `sample_views` training
+    views; returns the sample views."""
     lpips, metrics["lpips_status"] = load_lpips(device)
     cm_ho, psnr_val, ssim_val, lpips_val, views = ConfusionMatrix(), [], [], [], []
     ho_frames, ho_confusions = [], []
@@ -223,7 +222,7 @@ def _map_metrics(run: Path, seq: Sequence, cfg: dict, device: str, metrics: dict
         est_stamps, est_poses = _keyframe_poses(run, name) if store is not None else ([], [])
         by_stamp = {f.stamp_ns: f for f in trav.inline_frames}
         held_out = name != "train"
-        picks = _pick(len(est_stamps), int(cfg.get("sample_views", 3)))
+        picks = _pick(len(est_stamps), sample_views)
         for k, (stamp, T_wr) in enumerate(zip(est_stamps, est_poses)):
             if not held_out and k not in picks:
                 continue
