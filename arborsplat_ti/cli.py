@@ -26,7 +26,7 @@ import argparse
 import json
 import os
 import sys
-from dataclasses import replace
+from dataclasses import fields, replace
 from pathlib import Path
 
 # torch's OpenMP workers otherwise spin after each op and steal the cores from Taichi's threads
@@ -199,7 +199,7 @@ def _inventory(a) -> None:
     from .evaluation.inventory import METRIC_KEYS
     from .evaluation.run_metrics import inventory_metrics
     from .evaluation.trajectory import read_tum
-    from .inventory import INVENTORY_DIR, run_inventory
+    from .inventory import INVENTORY_DIR, InventoryConfig, run_inventory
 
     info_path = a.run_dir / "run.json"
     try:
@@ -207,8 +207,10 @@ def _inventory(a) -> None:
     except json.JSONDecodeError as exc:
         raise DatasetError(info_path, f"not JSON ({exc})") from None
     run_cfg = info.get("config", {})   # the run's own settings, then --set inventory.KEY=VALUE
-    cfg = update(update(RunConfig(), {k: run_cfg[k] for k in ("inventory", "fusion") if k in run_cfg}),
-                 parse_overrides(list(a.set)))
+    known = {f.name for f in fields(InventoryConfig)}   # a run of an older detector: its obsolete keys go
+    own = {"inventory": {k: v for k, v in run_cfg.get("inventory", {}).items() if k in known},
+           "fusion": run_cfg.get("fusion", {})}
+    cfg = update(update(RunConfig(), own), parse_overrides(list(a.set)))
     viewpoints = [read_tum(p)[1][:, :2, 3] for p in sorted(a.run_dir.glob("trajectory_*.tum"))]
     tables = run_inventory(a.run_dir, cfg.inventory, cfg.fusion.voxel_size_m,
                            np.concatenate(viewpoints) if viewpoints else None)

@@ -33,7 +33,8 @@ from ..classes import CANOPY, FRUIT, GROUND, TRELLIS, TRUNK
 from ..data.inventory_files import TRUNK_DIAMETER_HEIGHT_M, Table, empty_table, make_table
 from ..geometry import hull_volume
 from .config import InventoryConfig
-from .geometry import GroundModel, circle_diameter, cluster_members, dbscan, row_direction, rows_of
+from .geometry import (GroundModel, circle_diameter, cluster_members, column_levels, dbscan, peaks,
+                       row_direction, row_lines, row_offsets, rows_of)
 
 TRUNK_AXIS_WINDOW_M = 0.25    # trunk points this close to the axis fix its diameter (orchard trunks < 0.5 m)
 
@@ -54,22 +55,6 @@ class LabelledPoints:
         return self.xyz[keep]
 
 
-def _column_levels(xyz: np.ndarray, cell_m: float) -> np.ndarray:
-    """(N,) number of distinct `cell_m` levels among the points in each point's 3x3 column of cells."""
-    ijk = np.floor(xyz / cell_m).astype(np.int64)
-    cells = {}
-    for (i, j, k) in np.unique(ijk, axis=0):
-        cells.setdefault((i, j), set()).add(k)
-    out = np.zeros(len(xyz), np.int64)
-    for n, (i, j, _) in enumerate(ijk):
-        levels = set()
-        for di in (-1, 0, 1):
-            for dj in (-1, 0, 1):
-                levels |= cells.get((i + di, j + dj), set())
-        out[n] = len(levels)
-    return out
-
-
 def detect_posts(cloud: LabelledPoints, fine: LabelledPoints | None, ground: GroundModel, cfg: InventoryConfig
                  ) -> Table:
     """Posts from the trellis voxels and the fine trellis points together (module docstring, 2.);
@@ -78,7 +63,10 @@ def detect_posts(cloud: LabelledPoints, fine: LabelledPoints | None, ground: Gro
     if len(trellis) == 0:
         return empty_table("posts")
     h = trellis[:, 2] - np.nan_to_num(ground.height(trellis[:, :2]), nan=trellis[:, 2].min())
-    column = _column_levels(trellis, cloud.spacing_m) >= cfg.post_min_levels
+    # the 3x3 cells of the voxel grid around each point's cell: centres within 1.5 cells
+    _, levels, cell = column_levels(trellis[:, :2], np.floor(h / cloud.spacing_m), cloud.spacing_m,
+                                    1.5 * cloud.spacing_m)
+    column = levels[cell] >= cfg.post_min_levels
     pts, h = trellis[column], h[column]
     feet, heights, sizes = [], [], []
     for idx in cluster_members(dbscan(pts[:, :2], cfg.post_cluster_eps_m, 1)):
@@ -98,29 +86,60 @@ def detect_posts(cloud: LabelledPoints, fine: LabelledPoints | None, ground: Gro
                       z=f[:, 2], height_m=heights)
 
 
-def _trunk_clusters(cloud: LabelledPoints, fine: LabelledPoints | None, ground: GroundModel,
-                    cfg: InventoryConfig) -> list[np.ndarray]:
-    """The trunk points (M_k, 3) of each tree: the cloud's trunk voxels and the fine trunk points
-    (Gaussian centres) together, clustered on the ground plane; a cluster is a trunk when it holds
-    `trunk_min_voxels` voxels or `trunk_min_fine_points` fine points and spans `trunk_min_span_m`
-    in height. Each trunk's points are its fine points where it has
-    enough of them (finer than the voxel grid), else its voxels."""
+@dataclass
+class TrunkCandidate:
+    """One trunk found on the ground plane, before the row rules."""
+
+    points: np.ndarray      # (M, 3) its surface points (fine points where it has enough, else voxels)
+    levels: int             # distinct height levels of its column: how strong a trunk it is
+
+
+def _trunk_points(cloud: LabelledPoints, fine: LabelledPoints | None, ground: GroundModel, cfg: InventoryConfig
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The trunk voxels seen by `trunk_min_observations` keyframes and the fine trunk points
+    together, up to `trunk_max_height_m` above the ground: (N, 3) points, (N,) heights above the
+    ground [m] (above the lowest trunk point where no ground is near), (N,) whether each is fine."""
     voxels = cloud.of(TRUNK, cfg.trunk_min_observations)
     finer = fine.of(TRUNK) if fine is not None else np.zeros((0, 3))
     trunk = np.concatenate([voxels, finer])
     is_fine = np.arange(len(trunk)) >= len(voxels)
     if len(trunk) == 0:
-        return []
+        return trunk, np.zeros(0), is_fine
     g = ground.height(trunk[:, :2])
-    low = ~np.isfinite(g) | (trunk[:, 2] - np.nan_to_num(g) <= cfg.trunk_max_height_m)
-    trunk, is_fine = trunk[low], is_fine[low]
+    h = trunk[:, 2] - np.where(np.isfinite(g), g, trunk[:, 2].min())
+    low = h <= cfg.trunk_max_height_m
+    return trunk[low], h[low], is_fine[low]
+
+
+def _trunk_candidates(cloud: LabelledPoints, fine: LabelledPoints | None, ground: GroundModel,
+                      cfg: InventoryConfig) -> list[TrunkCandidate]:
+    """Trunks as vertical columns of trunk points (`_trunk_points`): on a `trunk_grid_m` grid, the
+    distinct `cloud.spacing_m` height levels within `trunk_radius_m` of each cell
+    (`column_levels`); the columns that are the highest within `trunk_nms_radius_m` and fill
+    `trunk_min_levels` levels are trunk axes (`peaks`; ties go to the cell with more points). A
+    trunk's points are those within `trunk_radius_m` of its axis; it is kept when it holds
+    `trunk_min_voxels` voxels or `trunk_min_fine_points` fine points (or the same share of both
+    together), spans `trunk_min_span_m` in
+    height and reaches down to `trunk_max_foot_m` above the ground (a trunk stands on it; a
+    branch or a streak of noise in the crown does not)."""
+    trunk, h, is_fine = _trunk_points(cloud, fine, ground, cfg)
+    if len(trunk) == 0:
+        return []
+    centres, levels, cell = column_levels(trunk[:, :2], np.floor(h / cloud.spacing_m), cfg.trunk_grid_m,
+                                          cfg.trunk_radius_m)
+    counts = np.bincount(cell, minlength=len(centres))
+    tie_break = counts / (counts.max() + 1.0)       # < 1: never outweighs one level
     out = []
-    for idx in cluster_members(dbscan(trunk[:, :2], cfg.trunk_cluster_eps_m, 1)):
+    points = cKDTree(trunk[:, :2])
+    for c in peaks(centres, levels + tie_break, cfg.trunk_min_levels, cfg.trunk_nms_radius_m):
+        idx = np.asarray(points.query_ball_point(centres[c], cfg.trunk_radius_m), np.int64)
         n_fine = int(is_fine[idx].sum())
-        pts = trunk[idx[is_fine[idx]]] if n_fine >= cfg.trunk_min_fine_points else trunk[idx[~is_fine[idx]]]
-        enough = n_fine >= cfg.trunk_min_fine_points or len(idx) - n_fine >= cfg.trunk_min_voxels
-        if enough and np.ptp(pts[:, 2]) >= cfg.trunk_min_span_m:
-            out.append(pts)
+        # the two sources' evidence adds up: 2 of 3 voxels and 10 of 15 Gaussians make a trunk
+        enough = n_fine / cfg.trunk_min_fine_points + (len(idx) - n_fine) / cfg.trunk_min_voxels >= 1.0
+        own = idx[is_fine[idx]] if n_fine >= cfg.trunk_min_fine_points else idx[~is_fine[idx]]
+        if (enough and len(own) and np.ptp(trunk[own, 2]) >= cfg.trunk_min_span_m
+                and h[idx].min() <= cfg.trunk_max_foot_m):
+            out.append(TrunkCandidate(trunk[own], int(levels[c])))
     return out
 
 
@@ -139,35 +158,103 @@ def _column_votes(points: list[LabelledPoints], xy: np.ndarray, ground_z: float,
     return canopy, trellis
 
 
-def _separate(trunks: list[np.ndarray], posts: Table, points: list[LabelledPoints], ground: GroundModel,
-              cfg: InventoryConfig) -> tuple[list[np.ndarray], Table]:
-    """Trunk clusters that are posts' feet (a post's foot labelled trunk) and posts that are
-    trees (a leader labelled trellis): a trunk cluster is a tree unless the column above it holds
-    more trellis than canopy points (`_column_votes`); a post closer than `post_exclusion_m` to a
-    tree is dropped, and a trunk cluster read as a post becomes one where there is none within
-    `post_min_spacing_m` (its top: the column's highest trellis point). Returns the trees' trunk points and the posts (renumbered)."""
+def _separate(trunks: list[TrunkCandidate], posts: Table, points: list[LabelledPoints], ground: GroundModel,
+              cfg: InventoryConfig) -> tuple[list[TrunkCandidate], Table]:
+    """Trunk candidates that are posts' feet (a post's foot labelled trunk): a candidate is a tree
+    unless the column above it holds more trellis than canopy points (`_column_votes`), or none
+    of either beside a post (within `post_exclusion_m`); a candidate read as a post becomes one
+    where there is none within `post_min_spacing_m` (its top: the column's highest trellis
+    point). Returns the trees' trunks and the posts (renumbered)."""
     post_xy = np.column_stack([posts["x"], posts["y"]])
-    keep_post = np.ones(len(post_xy), bool)
     trees, new_posts = [], []
-    for pts in trunks:
+    for trunk in trunks:
+        pts = trunk.points
         xy = np.median(pts[:, :2], axis=0)
         gz = ground.height(xy[None])[0]
         gz = pts[:, 2].min() if not np.isfinite(gz) else gz
         canopy, trellis = _column_votes(points, xy, gz, cfg)
         near = np.linalg.norm(post_xy - xy, axis=1) < cfg.post_exclusion_m if len(post_xy) else np.zeros(0, bool)
         if canopy >= trellis and (canopy > 0 or not near.any()):
-            trees.append(pts)
-            keep_post &= ~near
+            trees.append(trunk)
         elif not len(post_xy) or np.linalg.norm(post_xy - xy, axis=1).min() >= cfg.post_min_spacing_m:
             top = max(p.xyz[(p.labels == TRELLIS) & (np.linalg.norm(p.xyz[:, :2] - xy, axis=1) <= cfg.column_radius_m),
                             2].max(initial=-np.inf) for p in points)
             new_posts.append([*xy, gz, top - gz + 0.5 * points[0].spacing_m])
     extra = np.array(new_posts).reshape(-1, 4)
-    kept = {c: np.concatenate([v[keep_post], extra[:, k]]) if c in ("x", "y", "z", "height_m") else v[keep_post]
-            for c, k, v in ((c, {"x": 0, "y": 1, "z": 2, "height_m": 3}.get(c, 0), v) for c, v in posts.items())}
+    kept = {c: np.concatenate([posts[c], extra[:, k]]) for c, k in (("x", 0), ("y", 1), ("z", 2), ("height_m", 3))}
     kept["row"] = np.zeros(len(kept["x"]), np.int64)
     kept["post_id"] = np.arange(len(kept["x"]))
     return trees, make_table("posts", **kept)
+
+
+def _row_rules(feet_xy: np.ndarray, strength: np.ndarray, viewpoints: np.ndarray, cfg: InventoryConfig
+               ) -> np.ndarray:
+    """(T,) which of the (T, 2) trunk feet are trees by the row structure (orchard trees are
+    planted on straight rows at a regular spacing), given each one's column `strength` (T,):
+    1. seen from a keyframe within `view_range_m` (when viewpoints are given);
+    2. in a row (`rows_of`) of `row_min_trees` or more, within `row_max_offset_m` of its row's
+       line (`row_lines`, a robust fit: one stray detection does not move it);
+    3. of two in a row closer than `trunk_merge_fraction` of the median spacing of neighbours
+       along the rows (one trunk split in two by occlusion or noise), the stronger."""
+    keep = np.ones(len(feet_xy), bool)
+    if len(viewpoints) and len(feet_xy):
+        keep &= cKDTree(viewpoints).query(feet_xy)[0] <= cfg.view_range_m
+    direction = row_direction(feet_xy[keep])
+    rows = np.full(len(feet_xy), -1, np.int64)
+    rows[keep] = rows_of(feet_xy[keep], direction, cfg.row_gap_m)
+    sizes = np.bincount(rows[keep], minlength=1)
+    keep &= (rows >= 0) & (sizes[np.maximum(rows, 0)] >= cfg.row_min_trees)
+    lines = row_lines(feet_xy[keep], rows[keep], direction)
+    order = list(lines)
+    offsets = row_offsets(feet_xy, lines, direction)
+    own = np.array([offsets[t, order.index(r)] if r in lines else np.inf for t, r in enumerate(rows)])
+    keep &= own <= cfg.row_max_offset_m
+    return keep & _merge_close(feet_xy, strength, rows, keep, direction, cfg.trunk_merge_fraction)
+
+
+def _merge_close(feet_xy: np.ndarray, strength: np.ndarray, rows: np.ndarray, keep: np.ndarray,
+                 direction: np.ndarray, fraction: float) -> np.ndarray:
+    """(T,) which kept trunks survive merging: the spacing of a row's trees is the median distance
+    between neighbours along it (over all rows); of two in a row closer than `fraction` of it, the
+    weaker goes. Repeated until nothing merges: split trunks pull the median down, and each round
+    removes some of them (a few rounds; at most one per trunk)."""
+    keep = keep.copy()
+    along = feet_xy @ direction
+    for _ in range(len(feet_xy)):
+        steps = []
+        for r in np.unique(rows[keep]):
+            xy = feet_xy[keep & (rows == r)][np.argsort(along[keep & (rows == r)])]
+            steps.append(np.linalg.norm(np.diff(xy, axis=0), axis=1))
+        steps = np.concatenate(steps + [np.zeros(0)])
+        if not len(steps):
+            break
+        merge_m = fraction * float(np.median(steps))
+        before = keep.copy()
+        for t in np.argsort(-strength, kind="stable"):      # strongest first: it keeps its place
+            if keep[t]:
+                close = keep & (rows == rows[t]) & (np.linalg.norm(feet_xy - feet_xy[t], axis=1) < merge_m)
+                close[t] = False
+                keep &= ~close
+        if (keep == before).all():
+            break
+    return keep
+
+
+def _posts_of_rows(posts: Table, feet_xy: np.ndarray, cfg: InventoryConfig) -> Table:
+    """The posts farther than `post_exclusion_m` from every tree's (T, 2) foot (closer, the post
+    is the tree's leader labelled trellis) and, where there are rows, within `row_max_offset_m`
+    of a row's line (posts stand in the rows, at their ends and between trees)."""
+    post_xy = np.column_stack([posts["x"], posts["y"]])
+    if not len(post_xy) or not len(feet_xy):
+        return posts
+    keep = cKDTree(feet_xy).query(post_xy)[0] >= cfg.post_exclusion_m
+    if len(feet_xy) >= cfg.row_min_trees:
+        direction = row_direction(feet_xy)
+        lines = row_lines(feet_xy, rows_of(feet_xy, direction, cfg.row_gap_m), direction)
+        keep &= row_offsets(post_xy, lines, direction).min(axis=1) <= cfg.row_max_offset_m
+    kept = {c: v[keep] for c, v in posts.items()}
+    kept["post_id"] = np.arange(int(keep.sum()))
+    return make_table("posts", **kept)
 
 
 def trunk_centre(points: np.ndarray, viewpoints: np.ndarray, cfg: InventoryConfig) -> np.ndarray:
@@ -255,12 +342,15 @@ def build_inventory(cloud: LabelledPoints, cfg: InventoryConfig = InventoryConfi
     viewpoints = np.zeros((0, 2)) if viewpoints is None else np.asarray(viewpoints, np.float64).reshape(-1, 2)
     ground = GroundModel(cloud.of(GROUND), cfg.ground_neighbours, cfg.ground_radius_m)
     posts = detect_posts(cloud, fine, ground, cfg)
-    trunks, posts = _separate(_trunk_clusters(cloud, fine, ground, cfg), posts,
+    trunks, posts = _separate(_trunk_candidates(cloud, fine, ground, cfg), posts,
                               [cloud] + ([fine] if fine is not None else []), ground, cfg)
+    feet_xy = np.array([trunk_centre(t.points, viewpoints, cfg) for t in trunks]).reshape(-1, 2)
+    trees_here = _row_rules(feet_xy, np.array([t.levels for t in trunks], np.float64), viewpoints, cfg)
+    trunks, feet_xy = [t for t, k in zip(trunks, trees_here) if k], feet_xy[trees_here]
+    posts = _posts_of_rows(posts, feet_xy, cfg)
     posts_xy = np.column_stack([posts["x"], posts["y"]])
-    feet_xy = np.array([trunk_centre(p, viewpoints, cfg) for p in trunks]).reshape(-1, 2)
     gz = ground.height(feet_xy)
-    lowest = np.array([p[:, 2].min() - 0.5 * cloud.spacing_m for p in trunks])
+    lowest = np.array([t.points[:, 2].min() - 0.5 * cloud.spacing_m for t in trunks])
     feet = np.column_stack([feet_xy, np.where(np.isfinite(gz), gz, lowest) if len(trunks) else np.zeros(0)])
     direction = row_direction(feet_xy)
     rows = rows_of(feet_xy, direction, cfg.row_gap_m)

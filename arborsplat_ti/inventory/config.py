@@ -15,12 +15,17 @@ class InventoryConfig:
     # Ground model: the median height of the nearest ground voxels.
     ground_neighbours: int = 16
     ground_radius_m: float = 2.0        # farther ground voxels do not count; none: the lowest point nearby
-    # Trunks: columns of trunk voxels, clustered on the ground plane (Open3D DBSCAN).
+    # Trunks: vertical columns of trunk points on a ground-plane grid, the highest column within
+    # a radius is a trunk axis (build._trunk_candidates).
     trunk_max_height_m: float = 1.4     # trunk voxels above this are not searched (crown, noise)
-    trunk_cluster_eps_m: float = 0.15   # neighbours within: face and diagonal neighbours of a 10 cm grid
+    trunk_grid_m: float = 0.05          # ground-plane cells the columns are counted on (half a voxel)
+    trunk_radius_m: float = 0.15        # a trunk's points lie this close to its axis (radius <= 0.1 m + stereo noise)
+    trunk_min_levels: int = 3           # distinct height levels (voxel size) in the column: a streak crosses 1-2
+    trunk_nms_radius_m: float = 0.3     # one axis within this radius (trees of any orchard stand farther apart)
     trunk_min_voxels: int = 3
     trunk_min_fine_points: int = 15     # or this many of the map's trunk Gaussians
-    trunk_min_span_m: float = 0.25      # vertical extent of a trunk cluster (voxel centres)
+    trunk_min_span_m: float = 0.25      # vertical extent of a trunk's points (voxel centres)
+    trunk_max_foot_m: float = 0.4       # its lowest point at most this high: a trunk stands on the ground
     trunk_min_observations: int = 2     # voxels seen from fewer keyframes are left out (stray matches)
     trunk_silhouette_percentile: float = 75.0   # depth of the sides among the surface points (stereo bleed lies behind)
     view_range_m: float = 8.0           # keyframes within this distance say which side a trunk was seen from
@@ -40,7 +45,11 @@ class InventoryConfig:
     # Fruit: fruit-labelled points clustered in 3-D; lower than this above ground: fallen.
     fruit_cluster_eps_m: float = 0.05   # Gaussian centres (at least 1.5 voxels for the cloud)
     fruit_fallen_max_height_m: float = 0.3
+    # Rows (build._row_rules): trees stand on straight rows at a regular spacing.
     row_gap_m: float = 1.0              # trunks farther apart across the row direction: another row
+    row_min_trees: int = 2              # a lone trunk off every row is noise
+    row_max_offset_m: float = 0.3       # from the row's line: planting tolerance (~0.1 m) + mapping error
+    trunk_merge_fraction: float = 0.5   # two trunks of a row closer than this x the median spacing: one
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -94,3 +94,66 @@ def circle_diameter(xy: np.ndarray) -> float:
         return float("nan")
     r2 = sol[2] + sol[0] ** 2 + sol[1] ** 2
     return float(2.0 * np.sqrt(r2)) if r2 > 0 else float("nan")
+
+
+def column_levels(xy: np.ndarray, level: np.ndarray, cell_m: float, radius_m: float
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Vertical columns of points on a ground-plane grid: the occupied `cell_m` cells' centres
+    (C, 2), the number of distinct levels (C,) among the points within `radius_m` of each cell
+    centre, and each point's cell (N,). `level`: (N,) int height level of each (N, 2) point,
+    0..62. A vertical object (a trunk, a post) fills many levels in a small disc; a horizontal
+    streak of stereo or Gaussian noise crosses it at one or two."""
+    ij = np.floor(xy / cell_m).astype(np.int64)
+    cells, point_cell = np.unique(ij, axis=0, return_inverse=True)
+    point_cell = point_cell.reshape(-1)
+    masks = np.zeros(len(cells), np.int64)
+    np.bitwise_or.at(masks, point_cell, np.left_shift(np.int64(1), np.clip(level, 0, 62).astype(np.int64)))
+    centres = (cells + 0.5) * cell_m
+    union = np.zeros(len(cells), np.int64)
+    for c, near in enumerate(cKDTree(centres).query_ball_point(centres, radius_m)):
+        union[c] = np.bitwise_or.reduce(masks[near])
+    levels = np.array([bin(int(m)).count("1") for m in union], np.int64)
+    return centres, levels, point_cell
+
+
+def peaks(centres: np.ndarray, score: np.ndarray, min_score: float, radius_m: float) -> np.ndarray:
+    """Indices of the (C, 2) cells that are the highest `score` (C,) within `radius_m` (greedy
+    non-maximum suppression, highest first) and reach `min_score`, in descending score."""
+    order = np.argsort(-score, kind="stable")
+    near = cKDTree(centres).query_ball_point(centres, radius_m)
+    suppressed = np.zeros(len(centres), bool)
+    out = []
+    for c in order:
+        if score[c] < min_score:
+            break
+        if not suppressed[c]:
+            out.append(c)
+            suppressed[near[c]] = True
+    return np.asarray(out, np.int64)
+
+
+def row_lines(xy: np.ndarray, rows: np.ndarray, direction: np.ndarray) -> dict[int, tuple[float, float]]:
+    """Per row id: (intercept, slope) of its line, the across-row coordinate (left normal of
+    `direction`) as a function of the along-row one, a Theil-Sen fit (robust to a stray
+    detection) of the row's (N, 2) positions; a row of one or two: flat through their median."""
+    from scipy.stats import theilslopes
+
+    along, across = xy @ direction, xy @ np.array([-direction[1], direction[0]])
+    lines = {}
+    for r in np.unique(rows):
+        a, c = along[rows == r], across[rows == r]
+        if len(a) >= 3 and np.ptp(a) > 0:
+            slope, intercept, _, _ = theilslopes(c, a)
+            lines[int(r)] = (float(intercept), float(slope))
+        else:
+            lines[int(r)] = (float(np.median(c)), 0.0)
+    return lines
+
+
+def row_offsets(xy: np.ndarray, lines: dict[int, tuple[float, float]], direction: np.ndarray) -> np.ndarray:
+    """(N, R) across-row distance [m] of each (N, 2) position from each of the R row lines
+    (`row_lines`, in the order of its keys)."""
+    along, across = xy @ direction, xy @ np.array([-direction[1], direction[0]])
+    if not lines:
+        return np.zeros((len(xy), 0))
+    return np.column_stack([np.abs(across - (b + s * along)) for b, s in lines.values()])
