@@ -119,8 +119,7 @@ def _trunk_candidates(cloud: LabelledPoints, fine: LabelledPoints | None, ground
     `trunk_min_levels` levels are trunk axes (`peaks`; ties go to the cell with more points). A
     trunk's points are those within `trunk_radius_m` of its axis; it is kept when it holds
     `trunk_min_voxels` voxels or `trunk_min_fine_points` fine points (or the same share of both
-    together), spans `trunk_min_span_m` in
-    height and reaches down to `trunk_max_foot_m` above the ground (a trunk stands on it; a
+    together) and reaches down to `trunk_max_foot_m` above the ground (a trunk stands on it; a
     branch or a streak of noise in the crown does not)."""
     trunk, h, is_fine = _trunk_points(cloud, fine, ground, cfg)
     if len(trunk) == 0:
@@ -136,9 +135,10 @@ def _trunk_candidates(cloud: LabelledPoints, fine: LabelledPoints | None, ground
         n_fine = int(is_fine[idx].sum())
         # the two sources' evidence adds up: 2 of 3 voxels and 10 of 15 Gaussians make a trunk
         enough = n_fine / cfg.trunk_min_fine_points + (len(idx) - n_fine) / cfg.trunk_min_voxels >= 1.0
-        own = idx[is_fine[idx]] if n_fine >= cfg.trunk_min_fine_points else idx[~is_fine[idx]]
-        if (enough and len(own) and np.ptp(trunk[own, 2]) >= cfg.trunk_min_span_m
-                and h[idx].min() <= cfg.trunk_max_foot_m):
+        # its points: the finer source where it suffices alone, else the voxels, else both together
+        own = (idx[is_fine[idx]] if n_fine >= cfg.trunk_min_fine_points else
+               idx[~is_fine[idx]] if len(idx) - n_fine >= cfg.trunk_min_voxels else idx)
+        if enough and h[idx].min() <= cfg.trunk_max_foot_m:
             out.append(TrunkCandidate(trunk[own], int(levels[c])))
     return out
 
@@ -161,8 +161,8 @@ def _column_votes(points: list[LabelledPoints], xy: np.ndarray, ground_z: float,
 def _separate(trunks: list[TrunkCandidate], posts: Table, points: list[LabelledPoints], ground: GroundModel,
               cfg: InventoryConfig) -> tuple[list[TrunkCandidate], Table]:
     """Trunk candidates that are posts' feet (a post's foot labelled trunk): a candidate is a tree
-    unless the column above it holds more trellis than canopy points (`_column_votes`), or none
-    of either beside a post (within `post_exclusion_m`); a candidate read as a post becomes one
+    unless the columns above it and above the posts within `post_exclusion_m` (one object) hold
+    more trellis than canopy points (`_column_votes`), or none of either beside a post; a candidate read as a post becomes one
     where there is none within `post_min_spacing_m` (its top: the column's highest trellis
     point). Returns the trees' trunks and the posts (renumbered)."""
     post_xy = np.column_stack([posts["x"], posts["y"]])
@@ -172,8 +172,10 @@ def _separate(trunks: list[TrunkCandidate], posts: Table, points: list[LabelledP
         xy = np.median(pts[:, :2], axis=0)
         gz = ground.height(xy[None])[0]
         gz = pts[:, 2].min() if not np.isfinite(gz) else gz
-        canopy, trellis = _column_votes(points, xy, gz, cfg)
         near = np.linalg.norm(post_xy - xy, axis=1) < cfg.post_exclusion_m if len(post_xy) else np.zeros(0, bool)
+        # one object: the columns above the candidate and above the posts beside it vote together
+        votes = [_column_votes(points, c, gz, cfg) for c in [xy, *post_xy[near]]]
+        canopy, trellis = (sum(v) for v in zip(*votes))
         if canopy >= trellis and (canopy > 0 or not near.any()):
             trees.append(trunk)
         elif not len(post_xy) or np.linalg.norm(post_xy - xy, axis=1).min() >= cfg.post_min_spacing_m:
@@ -192,8 +194,7 @@ def _row_rules(feet_xy: np.ndarray, strength: np.ndarray, viewpoints: np.ndarray
     """(T,) which of the (T, 2) trunk feet are trees by the row structure (orchard trees are
     planted on straight rows at a regular spacing), given each one's column `strength` (T,):
     1. seen from a keyframe within `view_range_m` (when viewpoints are given);
-    2. in a row (`rows_of`) of `row_min_trees` or more, within `row_max_offset_m` of its row's
-       line (`row_lines`, a robust fit: one stray detection does not move it);
+    2. within `row_max_offset_m` of the line of its row (`rows_of`) (`row_lines`, a robust fit: one stray detection does not move it);
     3. of two in a row closer than `trunk_merge_fraction` of the median spacing of neighbours
        along the rows (one trunk split in two by occlusion or noise), the stronger."""
     keep = np.ones(len(feet_xy), bool)
@@ -202,8 +203,6 @@ def _row_rules(feet_xy: np.ndarray, strength: np.ndarray, viewpoints: np.ndarray
     direction = row_direction(feet_xy[keep])
     rows = np.full(len(feet_xy), -1, np.int64)
     rows[keep] = rows_of(feet_xy[keep], direction, cfg.row_gap_m)
-    sizes = np.bincount(rows[keep], minlength=1)
-    keep &= (rows >= 0) & (sizes[np.maximum(rows, 0)] >= cfg.row_min_trees)
     lines = row_lines(feet_xy[keep], rows[keep], direction)
     order = list(lines)
     offsets = row_offsets(feet_xy, lines, direction)
@@ -242,16 +241,14 @@ def _merge_close(feet_xy: np.ndarray, strength: np.ndarray, rows: np.ndarray, ke
 
 def _posts_of_rows(posts: Table, feet_xy: np.ndarray, cfg: InventoryConfig) -> Table:
     """The posts farther than `post_exclusion_m` from every tree's (T, 2) foot (closer, the post
-    is the tree's leader labelled trellis) and, where there are rows, within `row_max_offset_m`
-    of a row's line (posts stand in the rows, at their ends and between trees)."""
+    is the tree's leader labelled trellis) and within `row_max_offset_m` of a row's line (posts stand in the rows, at their ends and between trees)."""
     post_xy = np.column_stack([posts["x"], posts["y"]])
     if not len(post_xy) or not len(feet_xy):
         return posts
     keep = cKDTree(feet_xy).query(post_xy)[0] >= cfg.post_exclusion_m
-    if len(feet_xy) >= cfg.row_min_trees:
-        direction = row_direction(feet_xy)
-        lines = row_lines(feet_xy, rows_of(feet_xy, direction, cfg.row_gap_m), direction)
-        keep &= row_offsets(post_xy, lines, direction).min(axis=1) <= cfg.row_max_offset_m
+    direction = row_direction(feet_xy)
+    lines = row_lines(feet_xy, rows_of(feet_xy, direction, cfg.row_gap_m), direction)
+    keep &= row_offsets(post_xy, lines, direction).min(axis=1) <= cfg.row_max_offset_m
     kept = {c: v[keep] for c, v in posts.items()}
     kept["post_id"] = np.arange(int(keep.sum()))
     return make_table("posts", **kept)
@@ -345,7 +342,9 @@ def build_inventory(cloud: LabelledPoints, cfg: InventoryConfig = InventoryConfi
     trunks, posts = _separate(_trunk_candidates(cloud, fine, ground, cfg), posts,
                               [cloud] + ([fine] if fine is not None else []), ground, cfg)
     feet_xy = np.array([trunk_centre(t.points, viewpoints, cfg) for t in trunks]).reshape(-1, 2)
-    trees_here = _row_rules(feet_xy, np.array([t.levels for t in trunks], np.float64), viewpoints, cfg)
+    sizes = np.array([len(t.points) for t in trunks], np.float64)
+    strength = np.array([t.levels for t in trunks], np.float64) + sizes / (sizes.max(initial=0.0) + 1.0)
+    trees_here = _row_rules(feet_xy, strength, viewpoints, cfg)
     trunks, feet_xy = [t for t, k in zip(trunks, trees_here) if k], feet_xy[trees_here]
     posts = _posts_of_rows(posts, feet_xy, cfg)
     posts_xy = np.column_stack([posts["x"], posts["y"]])

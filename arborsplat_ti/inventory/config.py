@@ -24,7 +24,6 @@ class InventoryConfig:
     trunk_nms_radius_m: float = 0.3     # one axis within this radius (trees of any orchard stand farther apart)
     trunk_min_voxels: int = 3
     trunk_min_fine_points: int = 15     # or this many of the map's trunk Gaussians
-    trunk_min_span_m: float = 0.25      # vertical extent of a trunk's points (voxel centres)
     trunk_max_foot_m: float = 0.4       # its lowest point at most this high: a trunk stands on the ground
     trunk_min_observations: int = 2     # voxels seen from fewer keyframes are left out (stray matches)
     trunk_silhouette_percentile: float = 75.0   # depth of the sides among the surface points (stereo bleed lies behind)
@@ -47,9 +46,10 @@ class InventoryConfig:
     fruit_fallen_max_height_m: float = 0.3
     # Rows (build._row_rules): trees stand on straight rows at a regular spacing.
     row_gap_m: float = 1.0              # trunks farther apart across the row direction: another row
-    row_min_trees: int = 2              # a lone trunk off every row is noise
     row_max_offset_m: float = 0.3       # from the row's line: planting tolerance (~0.1 m) + mapping error
-    trunk_merge_fraction: float = 0.5   # two trunks of a row closer than this x the median spacing: one
+    # of two trunks of a row closer than this x the median spacing, the weaker goes (a split trunk, a
+    # streak between two trees: planted rows keep their spacing within about +-20 %)
+    trunk_merge_fraction: float = 0.6
 
     def to_dict(self) -> dict:
         return asdict(self)
