@@ -1,8 +1,8 @@
 """Scoring the run's inventory against the generator's ground truth (<sequence>/ground_truth/).
 
-What counts: the objects the cameras saw. A true tree (post) is seen when one of its axis
-samples (`TREE_SAMPLES_M`, `POST_SAMPLES_M` above the foot) projects into at least
-`SEEN_MIN_VIEWS` keyframes (both traversals, ground-truth camera poses) within `SEEN_RANGE_M`
+What counts: the objects the cameras saw. A true tree (post) is seen when `SEEN_MIN_SAMPLES` of
+its axis samples (`TREE_SAMPLES_M`, `POST_SAMPLES_M` above the foot: a stretch of the trunk, not
+one pixel of it glimpsed through the foliage) each project into at least `SEEN_MIN_VIEWS` keyframes (both traversals, ground-truth camera poses) within `SEEN_RANGE_M`
 and is not hidden there: the ground-truth depth at its pixel is no nearer than the sample minus
 `OCCLUSION_TOLERANCE_M` (the trunk's own front surface is nearer than its axis). A true fruit is
 seen likewise at its centre, its front surface at the fruit's radius.
@@ -29,6 +29,7 @@ TREE_MATCH_M = 0.3
 FRUIT_MATCH_M = 0.1
 SEEN_RANGE_M = 6.0           # beyond, a camera's labels of a trunk are a few pixels wide
 SEEN_MIN_VIEWS = 2           # the fusion's voting wants more than one view
+SEEN_MIN_SAMPLES = 2         # of the three axis samples: most of the trunk's (post's) lower part
 OCCLUSION_TOLERANCE_M = 0.15
 TREE_SAMPLES_M = (0.2, 0.4, 0.6)
 POST_SAMPLES_M = (0.5, 1.0, 1.5)
@@ -69,12 +70,13 @@ def visible_views(points: np.ndarray, front_m: np.ndarray, views: Iterable) -> n
 
 
 def seen_mask(feet: np.ndarray, sample_heights: tuple[float, ...], views: list) -> np.ndarray:
-    """(N,) whether any sample above each (N, 3) foot is visible in SEEN_MIN_VIEWS views."""
+    """(N,) whether SEEN_MIN_SAMPLES of the samples above each (N, 3) foot are each visible in
+    SEEN_MIN_VIEWS views."""
     if len(feet) == 0:
         return np.zeros(0, bool)
     samples = np.concatenate([feet + np.array([0.0, 0.0, h]) for h in sample_heights])
     counts = visible_views(samples, np.zeros(len(samples)), views).reshape(len(sample_heights), len(feet))
-    return (counts >= SEEN_MIN_VIEWS).any(axis=0)
+    return (counts >= SEEN_MIN_VIEWS).sum(axis=0) >= min(SEEN_MIN_SAMPLES, len(sample_heights))
 
 
 def seen_objects(truth: dict[str, Table], views: list) -> dict[str, np.ndarray]:

@@ -117,7 +117,8 @@ def _trunk_candidates(cloud: LabelledPoints, fine: LabelledPoints | None, ground
     distinct `cloud.spacing_m` height levels within `trunk_radius_m` of each cell
     (`column_levels`); the columns that are the highest within `trunk_nms_radius_m` and fill
     `trunk_min_levels` levels are trunk axes (`peaks`; ties go to the cell with more points). A
-    trunk's points are those within `trunk_radius_m` of its axis; it is kept when it holds
+    trunk's points are those within `trunk_radius_m` of its axis (the mean of the points near the
+    peak); it is kept when it holds
     `trunk_min_voxels` voxels or `trunk_min_fine_points` fine points (or the same share of both
     together) and reaches down to `trunk_max_foot_m` above the ground (a trunk stands on it; a
     branch or a streak of noise in the crown does not)."""
@@ -131,7 +132,9 @@ def _trunk_candidates(cloud: LabelledPoints, fine: LabelledPoints | None, ground
     out = []
     points = cKDTree(trunk[:, :2])
     for c in peaks(centres, levels + tie_break, cfg.trunk_min_levels, cfg.trunk_nms_radius_m):
-        idx = np.asarray(points.query_ball_point(centres[c], cfg.trunk_radius_m), np.int64)
+        # one mean-shift step from the peak cell's centre: the axis within the cell, not at its corner
+        axis = trunk[points.query_ball_point(centres[c], cfg.trunk_radius_m), :2].mean(axis=0)
+        idx = np.asarray(points.query_ball_point(axis, cfg.trunk_radius_m), np.int64)
         n_fine = int(is_fine[idx].sum())
         # the two sources' evidence adds up: 2 of 3 voxels and 10 of 15 Gaussians make a trunk
         enough = n_fine / cfg.trunk_min_fine_points + (len(idx) - n_fine) / cfg.trunk_min_voxels >= 1.0
@@ -213,30 +216,30 @@ def _row_rules(feet_xy: np.ndarray, strength: np.ndarray, viewpoints: np.ndarray
 
 def _merge_close(feet_xy: np.ndarray, strength: np.ndarray, rows: np.ndarray, keep: np.ndarray,
                  direction: np.ndarray, fraction: float) -> np.ndarray:
-    """(T,) which kept trunks survive merging: the spacing of a row's trees is the median distance
-    between neighbours along it (over all rows); of two in a row closer than `fraction` of it, the
-    weaker goes. Repeated until nothing merges: split trunks pull the median down, and each round
-    removes some of them (a few rounds; at most one per trunk)."""
-    keep = keep.copy()
+    """(T,) which of the `keep` trunks survive merging: of two in a row closer than `fraction` of
+    the row spacing, the weaker goes (non-maximum suppression, strongest first). The spacing is
+    the median distance between neighbours along the rows among the survivors: split trunks pull
+    it down, so it is found by fixed-point iteration from the unmerged trunks (each round merges
+    from `keep` again with the new spacing; a few rounds)."""
     along = feet_xy @ direction
+    survivors = keep.copy()
     for _ in range(len(feet_xy)):
-        steps = []
-        for r in np.unique(rows[keep]):
-            xy = feet_xy[keep & (rows == r)][np.argsort(along[keep & (rows == r)])]
-            steps.append(np.linalg.norm(np.diff(xy, axis=0), axis=1))
+        steps = [np.linalg.norm(np.diff(feet_xy[m][np.argsort(along[m])], axis=0), axis=1)
+                 for m in (survivors & (rows == r) for r in np.unique(rows[survivors]))]
         steps = np.concatenate(steps + [np.zeros(0)])
         if not len(steps):
             break
         merge_m = fraction * float(np.median(steps))
-        before = keep.copy()
-        for t in np.argsort(-strength, kind="stable"):      # strongest first: it keeps its place
-            if keep[t]:
-                close = keep & (rows == rows[t]) & (np.linalg.norm(feet_xy - feet_xy[t], axis=1) < merge_m)
+        merged = keep.copy()
+        for t in np.argsort(-strength, kind="stable"):
+            if merged[t]:
+                close = merged & (rows == rows[t]) & (np.linalg.norm(feet_xy - feet_xy[t], axis=1) < merge_m)
                 close[t] = False
-                keep &= ~close
-        if (keep == before).all():
+                merged &= ~close
+        if (merged == survivors).all():
             break
-    return keep
+        survivors = merged
+    return survivors
 
 
 def _posts_of_rows(posts: Table, feet_xy: np.ndarray, cfg: InventoryConfig) -> Table:

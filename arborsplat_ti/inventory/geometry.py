@@ -53,17 +53,19 @@ class GroundModel:
         return out
 
 
-def row_direction(xy: np.ndarray) -> np.ndarray:
+def row_direction(xy: np.ndarray, bin_m: float = 0.2) -> np.ndarray:
     """(2,) unit direction of the rows through the (N, 2) trunk positions: the heading (mod 180°,
-    5° bins) most common among each trunk's vector to its nearest neighbour, the next tree in
-    its row; +x when there are fewer than two trunks."""
+    1° steps) along which the trunks line up best, the one whose across coordinates (left normal)
+    bunch into the fewest `bin_m` bins (largest sum of squared bin counts: trees of a row share
+    one across coordinate; a stray or split detection changes it by one count, not the heading);
+    +x when there are fewer than two trunks."""
     if len(xy) < 2:
         return np.array([1.0, 0.0])
-    _, j = cKDTree(xy).query(xy, k=2)
-    v = xy[j[:, 1]] - xy
-    heading = np.mod(np.arctan2(v[:, 1], v[:, 0]), np.pi)
-    hist, edges = np.histogram(heading, bins=36, range=(0, np.pi))
-    a = heading[(heading >= edges[hist.argmax()]) & (heading <= edges[hist.argmax() + 1])].mean()
+    angles = np.deg2rad(np.arange(180.0))
+    normals = np.column_stack([-np.sin(angles), np.cos(angles)])          # (180, 2)
+    across = np.floor(xy @ normals.T / bin_m).astype(np.int64)            # (N, 180)
+    score = [np.square(np.unique(across[:, k], return_counts=True)[1]).sum() for k in range(len(angles))]
+    a = angles[int(np.argmax(score))]
     d = np.array([np.cos(a), np.sin(a)])
     return d if d[np.abs(d).argmax()] > 0 else -d
 
