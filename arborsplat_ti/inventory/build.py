@@ -8,11 +8,19 @@
    highest voxel above the ground.
 3. Trunks: trunk voxels up to `trunk_max_height_m`, seen by `trunk_min_observations` keyframes,
    with the Gaussian map's trunk centres (the map holds trunks beyond the cloud's stereo range
-   gate), clustered on the ground plane; a cluster with enough of either, spanning
-   `trunk_min_span_m` in height and not at a post, is a tree. Its foot is the axis on the ground:
-   at the depth of the trunk's silhouette seen from the keyframes (`trunk_centre`).
-4. Rows: the trees' nearest-neighbour heading is the row direction; across it, gaps wider than
-   `row_gap_m` separate rows (numbered from the right of the direction).
+   gate). A trunk is a vertical column: on a fine ground-plane grid, the number of distinct
+   height levels within `trunk_radius_m` of each cell; the highest column within
+   `trunk_nms_radius_m` with `trunk_min_levels` levels is an axis (a horizontal streak of stereo
+   or Gaussian noise fills one or two levels, and cannot link two trunks into one as a clustering
+   by distance does), kept with enough points of either source (or both together) reaching down
+   to `trunk_max_foot_m` above the ground, and not at a post (`_separate`). Its foot is the axis
+   on the ground: at the depth of the trunk's silhouette seen from the keyframes (`trunk_centre`).
+4. Rows (`_row_rules`): the heading along which the trunks line up best is the row direction;
+   across it, gaps wider than `row_gap_m` separate rows (numbered from the right of the
+   direction). A tree is within `view_range_m` of a keyframe and within `row_max_offset_m` of its
+   row's robust line; of two closer than `trunk_merge_fraction` of the rows' median spacing (a
+   trunk split by occlusion, a streak between two trees) the weaker goes. Posts are kept on the
+   rows' lines and away from the trees (`_posts_of_rows`).
 5. Crowns: every canopy and fruit voxel goes to the nearest trunk within `crown_reach_m`: tree
    height = its highest such voxel within `crown_top_radius_m` of the axis; trunk height = its
    lowest canopy voxel within `first_branch_radius_m` of the axis (the first branch); canopy

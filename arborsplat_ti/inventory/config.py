@@ -2,7 +2,10 @@
 
 Heights are above the local ground, which is estimated from the cloud's ground voxels. The
 defaults are set from the generator's orchards (trunks 0.6-0.95 m to the first branch, posts
-3.0-3.3 m, trees 0.9-1.5 m apart in rows 3.2-3.8 m apart, fruit 7-8 cm) and a 10 cm voxel cloud.
+3.0-3.3 m, trees 0.9-1.5 m apart in rows 3.2-3.8 m apart, fruit 7-8 cm) and a 10 cm voxel cloud;
+the trunk and row rules were tuned on three presets (apple dormancy and flowering, pear
+flowering) and checked on the other three and on another seed (README, inventory). The spacing
+of the trees along the rows is not a setting: it is measured from the detections.
 """
 from __future__ import annotations
 
@@ -21,13 +24,14 @@ class InventoryConfig:
     trunk_grid_m: float = 0.05          # ground-plane cells the columns are counted on (half a voxel)
     trunk_radius_m: float = 0.15        # a trunk's points lie this close to its axis (radius <= 0.1 m + stereo noise)
     trunk_min_levels: int = 3           # distinct height levels (voxel size) in the column: a streak crosses 1-2
-    trunk_nms_radius_m: float = 0.3     # one axis within this radius (trees of any orchard stand farther apart)
+    trunk_nms_radius_m: float = 0.3     # one axis within this radius (fruit trees stand >= 0.5 m apart in a row)
     trunk_min_voxels: int = 3
     trunk_min_fine_points: int = 15     # or this many of the map's trunk Gaussians
     trunk_max_foot_m: float = 0.4       # its lowest point at most this high: a trunk stands on the ground
     trunk_min_observations: int = 2     # voxels seen from fewer keyframes are left out (stray matches)
     trunk_silhouette_percentile: float = 75.0   # depth of the sides among the surface points (stereo bleed lies behind)
-    view_range_m: float = 8.0           # keyframes within this distance say which side a trunk was seen from
+    view_range_m: float = 8.0           # keyframes within this distance say which side a trunk was seen from;
+    #                                     a trunk farther from every keyframe is not reported
     # Posts: trellis voxels in columns that reach high above the trunks (wires are thin rows).
     post_min_levels: int = 8            # distinct 10 cm levels in the column (3x3 cells) of trellis voxels
     post_min_top_m: float = 1.5         # the column must reach this high (trunks mislabelled trellis do not)
