@@ -242,3 +242,17 @@ def test_trunk_diameter_from_a_ring_and_none_from_a_flat_arc():
     x = np.linspace(-0.2, 0.2, 40)
     flat = np.column_stack([foot[0] + x, foot[1] + 0.05 + 0.002 * np.cos(x * 40), z])
     assert np.isnan(_trunk_diameter(trunk(flat), foot))
+
+
+def test_inventory_command_redoes_an_older_run(tmp_path, capsys):
+    """A run folder of an older detector: its obsolete inventory keys are dropped, the rest kept."""
+    import json
+
+    cloud, _ = _orchard()
+    cloud.to_ply(tmp_path / "semantic_cloud.ply")
+    (tmp_path / "run.json").write_text(json.dumps({"config": {"inventory": {"trunk_cluster_eps_m": 0.15,
+                                                                             "crown_reach_m": 0.2}}}))
+    assert main(["inventory", str(tmp_path)]) == 0
+    assert "6 trees" in capsys.readouterr().out
+    trees = read_inventory(tmp_path / "inventory")["trees"]
+    assert trees["fruit_count"].sum() == 0      # the run's own crown reach (0.2 m) holds: no fruit reaches a tree
