@@ -69,25 +69,39 @@ def visible_views(points: np.ndarray, front_m: np.ndarray, views: Iterable) -> n
     return count
 
 
-def seen_mask(feet: np.ndarray, sample_heights: tuple[float, ...], views: list) -> np.ndarray:
+def _axis_samples(feet: np.ndarray, sample_heights: tuple[float, ...]) -> np.ndarray:
+    """(S * N, 3) the samples above each (N, 3) foot, sample-major."""
+    return np.concatenate([feet + np.array([0.0, 0.0, h]) for h in sample_heights]) if len(feet) else np.zeros((0, 3))
+
+
+def _seen_from_counts(counts: np.ndarray, n_samples: int) -> np.ndarray:
+    """(N,) from the (S * N,) view counts of S axis samples per object: SEEN_MIN_SAMPLES of them
+    each visible in SEEN_MIN_VIEWS views."""
+    per_sample = counts.reshape(n_samples, -1) >= SEEN_MIN_VIEWS
+    return per_sample.sum(axis=0) >= min(SEEN_MIN_SAMPLES, n_samples)
+
+
+def seen_mask(feet: np.ndarray, sample_heights: tuple[float, ...], views: Iterable) -> np.ndarray:
     """(N,) whether SEEN_MIN_SAMPLES of the samples above each (N, 3) foot are each visible in
     SEEN_MIN_VIEWS views."""
-    if len(feet) == 0:
-        return np.zeros(0, bool)
-    samples = np.concatenate([feet + np.array([0.0, 0.0, h]) for h in sample_heights])
-    counts = visible_views(samples, np.zeros(len(samples)), views).reshape(len(sample_heights), len(feet))
-    return (counts >= SEEN_MIN_VIEWS).sum(axis=0) >= min(SEEN_MIN_SAMPLES, len(sample_heights))
+    samples = _axis_samples(feet, sample_heights)
+    return _seen_from_counts(visible_views(samples, np.zeros(len(samples)), views), len(sample_heights))
 
 
-def seen_objects(truth: dict[str, Table], views: list) -> dict[str, np.ndarray]:
-    """Seen masks of the true trees, posts and fruit (see the module docstring)."""
+def seen_objects(truth: dict[str, Table], views: Iterable) -> dict[str, np.ndarray]:
+    """Seen masks of the true trees, posts and fruit (see the module docstring), in one pass over
+    `views` (a generator is fine: a long route's depth maps need not be held at once)."""
     t, p, f = truth["trees"], truth["posts"], truth["fruit"]
-    feet = np.column_stack([t["trunk_x"], t["trunk_y"], t["trunk_z"]])
-    post_feet = np.column_stack([p["x"], p["y"], p["z"]])
-    fruit_xyz = np.column_stack([f["x"], f["y"], f["z"]])
-    fruit_views = visible_views(fruit_xyz, 0.5 * f["diameter_m"], views)
-    return {"trees": seen_mask(feet, TREE_SAMPLES_M, views), "posts": seen_mask(post_feet, POST_SAMPLES_M, views),
-            "fruit": fruit_views >= SEEN_MIN_VIEWS}
+    trees = _axis_samples(np.column_stack([t["trunk_x"], t["trunk_y"], t["trunk_z"]]), TREE_SAMPLES_M)
+    posts = _axis_samples(np.column_stack([p["x"], p["y"], p["z"]]), POST_SAMPLES_M)
+    fruit = np.column_stack([f["x"], f["y"], f["z"]])
+    points = np.concatenate([trees, posts, fruit])
+    front = np.concatenate([np.zeros(len(trees) + len(posts)), 0.5 * f["diameter_m"]])
+    counts = visible_views(points, front, views)
+    n_trees, n_posts = len(trees), len(posts)
+    return {"trees": _seen_from_counts(counts[:n_trees], len(TREE_SAMPLES_M)),
+            "posts": _seen_from_counts(counts[n_trees:n_trees + n_posts], len(POST_SAMPLES_M)),
+            "fruit": counts[n_trees + n_posts:] >= SEEN_MIN_VIEWS}
 
 
 def _ratio(num: int, den: int) -> float | None:

@@ -155,7 +155,7 @@ def inventory_metrics(run: Path, seq: Sequence) -> tuple[dict, dict[str, Table] 
     if pred is None or not truth_dir.is_dir():
         return {k: None for k in (*INVENTORY_KEYS, "inventory_counts")}, pred
     truth = read_inventory(truth_dir)
-    return score_inventory(pred, truth, seen_objects(truth, list(_ground_truth_views(run, seq)))), pred
+    return score_inventory(pred, truth, seen_objects(truth, _ground_truth_views(run, seq))), pred
 
 
 def _trajectory_metrics(run: Path, seq: Sequence, metrics: dict) -> dict[str, tuple[np.ndarray, np.ndarray]]:
