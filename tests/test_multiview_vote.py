@@ -50,3 +50,20 @@ def test_occluded_views_do_not_vote_and_ties_keep_the_own_label():
     assert n[6, 10] == 2                                # itself and view 1 only
     assert (voted[5:8, 8:12] == TRUNK).all()            # one vote each way: its own label stays
     assert (voted[9:] == GROUND).all()
+
+
+def test_keyframes_far_apart_or_sharing_nothing_do_not_vote():
+    from arborsplat_ti.evaluation.multiview import MAX_BASELINE_M
+
+    depth, right = _wall()
+    wrong = right.copy()
+    wrong[5:8, 8:12] = TRUNK
+    # the sky is seen from anywhere: a view past the baseline limit would vote on it, it is not asked
+    far = [_view(0.0, wrong, depth), _view(MAX_BASELINE_M + 1.0, right, depth), _view(MAX_BASELINE_M + 1.2, right, depth)]
+    voted, n = vote_labels(far, 0)
+    assert (n[right != 255] == 1).all() and (voted[5:8, 8:12] == TRUNK).all()
+    # a view turned away (facing -z) sees none of the probed pixels: no votes either
+    away = _view(0.2, right, depth)
+    away.T_world_cam[:3, :3] = np.diag([-1.0, 1.0, -1.0])
+    voted, n = vote_labels([_view(0.0, wrong, depth), away], 0)
+    assert (n == 1).all() and (voted[5:8, 8:12] == TRUNK).all()

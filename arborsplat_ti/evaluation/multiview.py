@@ -3,7 +3,7 @@ supervision labels reaches at each training keyframe (issue 15, item 1).
 
 Each training keyframe's pixel (at the label resolution) is lifted with the ground-truth depth at
 its centre into the world at the ground-truth camera pose and projected into every other
-training keyframe; where it lands inside that image and that keyframe's ground-truth depth there
+training keyframe within `MAX_BASELINE_M` of it; where it lands inside that image and that keyframe's ground-truth depth there
 agrees with the point's depth (within max(`rel_tol` z, `abs_tol_m`): the surface is seen, not
 occluded), that keyframe's supervision label there is one vote. Pixels without ground-truth depth
 (sky) are directions: they vote where the direction lands on another keyframe's sky. The pixel's
@@ -14,6 +14,12 @@ scored against the ground-truth labels with the pooled confusion matrix of `eval
 This uses ground truth twice (depth and poses), so it is a ceiling for a map that learns from
 these labels, not a method: it says how much of the supervision's per-frame error several views
 of the same surface can correct.
+
+Keyframes farther apart than `MAX_BASELINE_M` (the mapper's far plane) share at most surfaces
+beyond the range anything is mapped from; leaving those pairs out keeps the vote linear in the
+route's keyframes instead of quadratic (a 500 m route has ~500 keyframes: 250k pairs); of the
+rest, a pair whose probe pixels (every `PROBE_STRIDE`th) none land seen in the other keyframe is
+skipped without projecting the whole image (neighbouring alleys, views facing away).
 """
 from __future__ import annotations
 
@@ -27,6 +33,9 @@ from ..data.formats import read_labels, stamp_name
 from ..imaging import resize_labels
 from .semantic import ConfusionMatrix
 from .trajectory import read_tum
+
+MAX_BASELINE_M = 20.0
+PROBE_STRIDE = 37      # every 37th pixel (~1000 at 240x150) first: a pair that shares none is skipped
 
 
 @dataclass
@@ -54,16 +63,16 @@ def _rays(K: np.ndarray, h: int, w: int) -> np.ndarray:
                      np.ones(h * w)], axis=1)
 
 
-def _votes_from(src: VoteView, dst: VoteView, rays: np.ndarray, rel_tol: float, abs_tol_m: float
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """The labels `dst` gives to `src`'s pixels: (n,) pixel indices of src that dst sees and their
-    (n,) labels (ignore votes dropped)."""
+def _votes_from(src: VoteView, dst: VoteView, rays: np.ndarray, depth: np.ndarray, rel_tol: float,
+                abs_tol_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """The labels `dst` gives to src's pixels with (n, 3) camera rays (z = 1) and (n,) ground-truth
+    depths [m] (0: sky): (m,) indices into them that dst sees and their (m,) labels (ignore votes
+    dropped)."""
     h, w = dst.labels.shape
-    d = src.depth_m.reshape(-1).astype(np.float64)
-    surface = d > 0
+    surface = depth > 0
     T = np.linalg.inv(dst.T_world_cam) @ src.T_world_cam            # src camera -> dst camera
     # surface pixels are points; sky pixels are directions (rotation only)
-    pc = np.where(surface[:, None], rays * d[:, None], rays) @ T[:3, :3].T
+    pc = np.where(surface[:, None], rays * depth[:, None], rays) @ T[:3, :3].T
     pc[surface] += T[:3, 3]
     z = pc[:, 2]
     ok = z > 1e-6
@@ -92,10 +101,14 @@ def vote_labels(views: list[VoteView], i: int, rel_tol: float = 0.05, abs_tol_m:
     has_own = own != IGNORE
     counts[np.nonzero(has_own)[0], own[has_own]] = 1.5        # itself: one vote, and it wins ties
     n_views = has_own.astype(np.int64)
+    depth = src.depth_m.reshape(-1).astype(np.float64)
+    probe = slice(None, None, PROBE_STRIDE)
     for j, dst in enumerate(views):
-        if j == i:
+        if j == i or np.linalg.norm(dst.T_world_cam[:3, 3] - src.T_world_cam[:3, 3]) > MAX_BASELINE_M:
             continue
-        idx, lab = _votes_from(src, dst, rays, rel_tol, abs_tol_m)
+        if len(_votes_from(src, dst, rays[probe], depth[probe], rel_tol, abs_tol_m)[0]) == 0:
+            continue                   # sees none of the probed pixels: another stretch of the route
+        idx, lab = _votes_from(src, dst, rays, depth, rel_tol, abs_tol_m)
         np.add.at(counts, (idx, lab.astype(np.int64)), 1.0)
         n_views[idx] += 1
     voted = np.where(counts.max(axis=1) > 0, counts.argmax(axis=1), own).astype(np.uint8)
