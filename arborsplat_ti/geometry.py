@@ -38,29 +38,44 @@ def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     return points @ T[:3, :3].T + T[:3, 3]
 
 
-def interpolate_poses(stamps_ns: np.ndarray, poses: np.ndarray, query_ns) -> np.ndarray:
-    """Poses at `query_ns` from a time-ordered (P,) / (P,4,4) series: lerp position, slerp rotation.
+class PoseInterpolator:
+    """Poses at any stamps of a time-ordered (P,) / (P, 4, 4) series: lerp position, slerp rotation.
 
-    Queries outside [stamps[0], stamps[-1]] raise ValueError (no extrapolation)."""
-    scalar = np.ndim(query_ns) == 0
-    q = np.atleast_1d(np.asarray(query_ns, dtype=np.int64))
-    if len(stamps_ns) == 1:
-        if (q != stamps_ns[0]).any():
-            raise ValueError("one pose only: cannot interpolate at other stamps")
-        out = np.repeat(poses[:1], len(q), axis=0)
+    Built once per series (O(P)), then O(log P) per query, so a per-keyframe lookup in a long
+    route's ground truth does not grow with the route. Queries outside [stamps[0], stamps[-1]]
+    raise ValueError (no extrapolation)."""
+
+    def __init__(self, stamps_ns: np.ndarray, poses: np.ndarray):
+        self.stamps_ns = np.asarray(stamps_ns, dtype=np.int64)
+        self.poses = poses
+        # Times relative to the first stamp keep float64 resolution at the nanosecond level.
+        self._t = (self.stamps_ns - self.stamps_ns[0]).astype(np.float64)
+        self._slerp = Slerp(self._t, Rotation.from_matrix(poses[:, :3, :3])) if len(self.stamps_ns) > 1 else None
+
+    def __call__(self, query_ns) -> np.ndarray:
+        """(K, 4, 4) for (K,) stamps, (4, 4) for a scalar."""
+        scalar = np.ndim(query_ns) == 0
+        q = np.atleast_1d(np.asarray(query_ns, dtype=np.int64))
+        stamps_ns, poses = self.stamps_ns, self.poses
+        if len(stamps_ns) == 1:
+            if (q != stamps_ns[0]).any():
+                raise ValueError("one pose only: cannot interpolate at other stamps")
+            out = np.repeat(poses[:1], len(q), axis=0)
+            return out[0] if scalar else out
+        lo, hi = stamps_ns[0], stamps_ns[-1]
+        if (q < lo).any() or (q > hi).any():
+            raise ValueError(f"stamp outside the pose span [{lo}, {hi}] ns")
+        tq = (q - lo).astype(np.float64)
+        out = np.tile(np.eye(4), (len(q), 1, 1))
+        out[:, :3, :3] = self._slerp(tq).as_matrix()
+        for k in range(3):
+            out[:, k, 3] = np.interp(tq, self._t, poses[:, k, 3])
         return out[0] if scalar else out
-    lo, hi = stamps_ns[0], stamps_ns[-1]
-    if (q < lo).any() or (q > hi).any():
-        raise ValueError(f"stamp outside the pose span [{lo}, {hi}] ns")
-    # Times relative to the first stamp keep float64 resolution at the nanosecond level.
-    t = (stamps_ns - lo).astype(np.float64)
-    tq = (q - lo).astype(np.float64)
-    slerp = Slerp(t, Rotation.from_matrix(poses[:, :3, :3]))
-    out = np.tile(np.eye(4), (len(q), 1, 1))
-    out[:, :3, :3] = slerp(tq).as_matrix()
-    for k in range(3):
-        out[:, k, 3] = np.interp(tq, t, poses[:, k, 3])
-    return out[0] if scalar else out
+
+
+def interpolate_poses(stamps_ns: np.ndarray, poses: np.ndarray, query_ns) -> np.ndarray:
+    """Poses at `query_ns` from a time-ordered (P,) / (P,4,4) series (PoseInterpolator, once)."""
+    return PoseInterpolator(stamps_ns, poses)(query_ns)
 
 
 def rotation_angle(R: np.ndarray) -> float:

@@ -52,8 +52,9 @@ class KeyframeSelector:
 def select_keyframes(traversal: Traversal, selector: KeyframeSelector) -> list[CameraFrame]:
     """Inline-camera frames the selector picks on the ground-truth poses (frames outside the
     recorded pose span are skipped)."""
-    return [frame for frame in traversal.inline_frames
-            if traversal.gt_covers(frame.stamp_ns) and selector.offer(traversal.gt_pose_at(frame.stamp_ns))]
+    frames = [frame for frame in traversal.inline_frames if traversal.gt_covers(frame.stamp_ns)]
+    poses = traversal.gt_pose_at(np.array([f.stamp_ns for f in frames], np.int64)) if frames else []
+    return [frame for frame, T in zip(frames, poses) if selector.offer(T)]
 
 
 def stream_keyframes(traversal: Traversal, odometry: LidarOdometry, selector: KeyframeSelector,

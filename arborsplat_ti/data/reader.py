@@ -21,7 +21,7 @@ from typing import Iterator
 
 import numpy as np
 
-from ..geometry import interpolate_poses, pose_from_xyz_quat
+from ..geometry import PoseInterpolator, pose_from_xyz_quat
 from .calibration import Calibration, CameraCalibration
 from .formats import (
     DatasetError, parse_stamp, read_depth, read_labels, read_mono_inverse_depth, read_ply,
@@ -208,6 +208,7 @@ class Traversal:
     # wanted again by the mapper and the recording while odometry runs a keyframe (10-30 scans)
     # ahead, so each file is read once.
     _recent_scans: OrderedDict = field(default_factory=OrderedDict, repr=False, compare=False)
+    _gt_interpolator: PoseInterpolator | None = field(default=None, repr=False, compare=False)
 
     @property
     def inline_frames(self) -> list[CameraFrame]:
@@ -260,7 +261,9 @@ class Traversal:
         """Ground-truth T_world_robot at `stamps_ns` ((K,) or scalar): (K, 4, 4) or (4, 4).
 
         Linear in position, slerp in rotation; outside the recorded span it raises."""
-        return interpolate_poses(self.pose_stamps_ns, self.T_world_robot, stamps_ns)
+        if self._gt_interpolator is None:       # built once: a lookup per keyframe stays O(log P)
+            self._gt_interpolator = PoseInterpolator(self.pose_stamps_ns, self.T_world_robot)
+        return self._gt_interpolator(stamps_ns)
 
 
 @dataclass
