@@ -57,7 +57,7 @@ from dataclasses import asdict, dataclass, fields, replace
 import numpy as np
 from kiss_icp.config import KISSConfig
 from kiss_icp.config.config import AdaptiveThresholdConfig, DataConfig, MappingConfig, RegistrationConfig
-from kiss_icp.preprocess import get_preprocessor
+from kiss_icp.preprocess import Preprocessor
 from kiss_icp.voxelization import voxel_down_sample
 from scipy.spatial.transform import Rotation
 
@@ -114,8 +114,9 @@ class OdometryConfig:
     auto_icp_points: int = 3000         # voxel_size "auto": the first scan keeps about this many ICP points
     deskew: bool = True                 # motion-compensate each sweep with its per-point times
     motion_prior: str = "constant_velocity"  # or "constant_acceleration": initial guess and deskew motion
-    redeskew_tolerance: float | None = 0.5  # deskew again when the registered sweep motion moves a point at
-                                        # max range this many voxels from the prior's (None: never)
+    redeskew_tolerance: float | None = 0.5  # deskew again when the measured sweep motion moves a point at
+                                        # max range this many voxels from the one used (None: never)
+    redeskew_passes: int = 1            # at most this many times
     map_voxel_factor: float = 3.0       # gicp: map voxel / voxel_size
     gicp_neighbors: int = 10            # gicp: neighbours of each point's covariance
     gicp_max_distance_factor: float = 1.0  # gicp: largest match distance / map voxel
@@ -148,6 +149,8 @@ class OdometryConfig:
             raise ValueError(f"motion_prior must be one of {MOTION_PRIORS}, got {self.motion_prior!r}")
         if self.redeskew_tolerance is not None and not self.redeskew_tolerance >= 0:
             raise ValueError(f"redeskew_tolerance must be >= 0 or None, got {self.redeskew_tolerance}")
+        if self.redeskew_passes < 1:
+            raise ValueError(f"redeskew_passes must be >= 1, got {self.redeskew_passes}")
         if self.bad_scan not in BAD_SCAN_POLICIES:
             raise ValueError(f"bad_scan must be one of {BAD_SCAN_POLICIES}, got {self.bad_scan!r}")
         if self.min_points < 1:
@@ -226,6 +229,17 @@ def voxel_for_points(points: np.ndarray, target: int) -> float:
     return float(np.exp(hi))
 
 
+def voxel_representatives(points: np.ndarray, resolution: float) -> np.ndarray:
+    """Indices (K,) of one point (the first) of `points` (N, 3) [m] in each occupied cubic voxel
+    of side `resolution` [m]: a downsampling that keeps real points, so that their times stay
+    with them."""
+    cells = np.floor(points / resolution).astype(np.int64)
+    cells -= cells.min(axis=0)
+    size = cells.max(axis=0) + 1
+    _, first = np.unique((cells[:, 0] * size[1] + cells[:, 1]) * size[2] + cells[:, 2], return_index=True)
+    return first
+
+
 @dataclass(frozen=True)
 class ScanPose:
     """The odometry result of one scan."""
@@ -286,7 +300,7 @@ class LidarOdometry:
         self.settings: OdometryConfig | None = None
         self._T_robot_lidar = np.asarray(T_robot_lidar, dtype=np.float64)
         self._T_lidar_robot = invert(self._T_robot_lidar)
-        self._preprocessor = None       # KISS-ICP's deskew and range filter, once settings exist
+        self._deskewer = None           # KISS-ICP's deskewing, once settings exist
         self._registration = None       # the backend (registration.py), once settings exist
         self._last_pose = np.eye(4)     # T_odom_lidar at the last pose stamp
         self._motions: list[tuple[np.ndarray, int]] = []  # (LiDAR motion, interval [ns]) of the last two intervals
@@ -315,13 +329,14 @@ class LidarOdometry:
         pose_ns, span_s, timestamps = self._timing(stamp_ns, times)
         # Motion prior (constant velocity or acceleration): the motion over the new interval and this sweep
         prediction, sweep_motion = self._predict(pose_ns, span_s)
-        # Motion compensation and range filter (KISS-ICP's preprocessor)
-        frame = self._preprocess(pts, timestamps, sweep_motion)
+        # Range filter, then one point per voxel with its time (deskewing moves points, not their voxels much)
+        pts, timestamps, n_points = self._reduce(pts, timestamps)
         # Too few points to register: keep the prediction (or raise), the map stays as it is
-        if len(frame) < self.config.min_points:
-            return self._bad_scan(stamp_ns, pose_ns, prediction, len(frame), start)
-        # The backend's representation of the sweep (downsampled, with covariances for gicp)
-        prepared = self._registration.prepare(frame)
+        if n_points < self.config.min_points:
+            return self._bad_scan(stamp_ns, pose_ns, prediction, n_points, start)
+        # Motion compensation (KISS-ICP's), then the backend's representation of the sweep (with
+        # covariances for gicp)
+        prepared = self._registration.prepare(self._deskew(pts, timestamps, sweep_motion))
         # Initial guess: the last pose moved by the predicted motion
         initial_guess = self._last_pose @ prediction
         # Register against the local map (the first scan only seeds the map)
@@ -329,33 +344,52 @@ class LidarOdometry:
         # Second scan: the motion is known now, so deskew the first two sweeps with it and register again
         if self._first_sweep is not None and self.track:
             alignment, prepared = self._redo_start(pts, timestamps, span_s, pose_ns, alignment.pose)
-        # The sweep moved otherwise than predicted: deskew it with the registered motion, register again
-        elif self._motions and self._deskew_off(sweep_motion, alignment.pose, span_s, pose_ns):
-            alignment, prepared = self._redeskew(pts, timestamps, span_s, pose_ns, alignment.pose)
+        # The sweep moved otherwise than predicted: deskew it with the motion measured, register again
+        elif self._motions and span_s > 0.0 and self.settings.redeskew_tolerance is not None:
+            alignment, prepared = self._redeskew(pts, timestamps, span_s, pose_ns, sweep_motion, alignment, prepared)
         # Ill-conditioned or failed: keep the prediction, leave the map as it is
         if self._degenerate(alignment):
             self._event(stamp_ns, f"degenerate registration (condition {alignment.condition:.2g}, "
                                   f"{alignment.inliers} inliers): pose predicted")
             self._first_sweep = None
-            return self._accept(stamp_ns, pose_ns, initial_guess, "predicted", len(frame), start,
+            return self._accept(stamp_ns, pose_ns, initial_guess, "predicted", n_points, start,
                                 alignment.condition, degenerate=True)
         # Add the scan to the local map at its pose
         self._registration.insert(prepared, alignment.pose)
         # Keep the first sweep until the second scan gives the motion to deskew it with
         self._first_sweep = (pts, timestamps, span_s) if not self.track and len(timestamps) else None
         # Keep the motion and the pose for the next scan
-        return self._accept(stamp_ns, pose_ns, alignment.pose, "registered", len(frame), start, alignment.condition)
+        return self._accept(stamp_ns, pose_ns, alignment.pose, "registered", n_points, start, alignment.condition)
 
     def _start(self, pts: np.ndarray) -> None:
         self.settings = self.config.resolved(pts)
         s = self.settings
         log.info("odometry: %s, max range %.2f m, min range %.2f m, voxel %.3f m", s.backend, s.max_range,
                  s.min_range, s.voxel_size)
-        self._preprocessor = get_preprocessor(s.kiss_config())
+        # KISS-ICP's deskewing alone: the range filter runs before (_reduce), so points keep their times
+        self._deskewer = Preprocessor(max_range=np.inf, min_range=0.0, deskew=s.deskew, max_num_threads=s.max_num_threads)
         self._registration = BACKENDS[s.backend](s)
 
-    def _preprocess(self, pts, timestamps, motion) -> np.ndarray:
-        return self._preprocessor.preprocess(pts, timestamps, motion) if len(pts) and self.settings else pts[:0]
+    def _reduce(self, pts: np.ndarray, timestamps: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+        """The points (K, 3) [m] within the range limits, one per voxel of the backend's input
+        resolution (plus the earliest and latest, which fix the sweep's span in the deskewing),
+        their times (K,) (empty without deskewing) and how many points lay within range."""
+        if self.settings is None:
+            return pts[:0], timestamps[:0], 0
+        ranges = np.linalg.norm(pts, axis=1)
+        keep = np.flatnonzero((ranges > self.settings.min_range) & (ranges < self.settings.max_range))
+        if not len(keep):
+            return pts[:0], timestamps[:0], 0
+        chosen = keep[voxel_representatives(pts[keep], self._registration.input_resolution)]
+        if len(timestamps):
+            chosen = np.union1d(chosen, keep[[np.argmin(timestamps[keep]), np.argmax(timestamps[keep])]])
+            return pts[chosen], timestamps[chosen], len(keep)
+        return pts[chosen], timestamps, len(keep)
+
+    def _deskew(self, pts: np.ndarray, timestamps: np.ndarray, sweep_motion: np.ndarray) -> np.ndarray:
+        """Points (K, 3) moved to the sweep's latest time by `sweep_motion` (4, 4), LiDAR motion
+        from its earliest to its latest time (KISS-ICP's preprocessor; no times: unchanged)."""
+        return self._deskewer.preprocess(pts, timestamps, sweep_motion) if len(timestamps) else pts
 
     def _degenerate(self, alignment: Alignment) -> bool:
         """Ill-conditioned (condition number under min_condition) or failed (fewer than min_points
@@ -371,9 +405,9 @@ class LidarOdometry:
         dt_ns = pose_ns - self.track[-1].stamp_ns
         delta = invert(self._last_pose) @ new_pose
         self._registration.clear()
-        first = self._preprocess(first_pts, first_times, se3_power(delta, first_span_s * 1e9 / dt_ns))
+        first = self._deskew(first_pts, first_times, se3_power(delta, first_span_s * 1e9 / dt_ns))
         self._registration.insert(self._registration.prepare(first), self._last_pose)
-        prepared = self._registration.prepare(self._preprocess(pts, timestamps, se3_power(delta, span_s * 1e9 / dt_ns)))
+        prepared = self._registration.prepare(self._deskew(pts, timestamps, se3_power(delta, span_s * 1e9 / dt_ns)))
         return self._registration.align(prepared, new_pose), prepared
 
     # ----------------------------------------------------------------------------------------
@@ -417,24 +451,51 @@ class LidarOdometry:
         return predict_motion(self._motions, (pose_ns - self.track[-1].stamp_ns) * 1e-9, span_s,
                               self.config.motion_prior)
 
-    def _deskew_off(self, sweep_motion: np.ndarray, new_pose: np.ndarray, span_s: float, pose_ns: int) -> bool:
-        """Whether the sweep motion the registration implies moves a point at max range more than
-        `redeskew_tolerance` voxels away from where the predicted one put it."""
-        tolerance = self.settings.redeskew_tolerance
-        if tolerance is None or span_s == 0.0:
-            return False
-        registered = se3_power(invert(self._last_pose) @ new_pose, span_s * 1e9 / (pose_ns - self.track[-1].stamp_ns))
-        off = invert(sweep_motion) @ registered
-        shift_m = np.linalg.norm(off[:3, 3]) + rotation_angle(off[:3, :3]) * self.settings.max_range
-        return shift_m > tolerance * self.settings.voxel_size
+    def _redeskew(self, pts, timestamps, span_s, pose_ns, sweep_motion, alignment, prepared) -> tuple[Alignment, object]:
+        """Up to `redeskew_passes` times: measure the sweep's motion (`_measured_sweep_motion`) and,
+        where it moves a point at max range more than `redeskew_tolerance` voxels from where the
+        motion used put it, deskew the sweep with it and register it again from the last estimate
+        (the adaptive threshold learns from the first pass only). Counted once per scan (`redeskewed`)."""
+        for k in range(self.settings.redeskew_passes):
+            measured = self._measured_sweep_motion(pts, timestamps, span_s, pose_ns, sweep_motion, alignment.pose)
+            off = invert(sweep_motion) @ measured
+            if np.linalg.norm(off[:3, 3]) + rotation_angle(off[:3, :3]) * self.settings.max_range \
+                    <= self.settings.redeskew_tolerance * self.settings.voxel_size:
+                break
+            sweep_motion = measured
+            prepared = self._registration.prepare(self._deskew(pts, timestamps, sweep_motion))
+            alignment = self._registration.align(prepared, alignment.pose, refine=True)
+            self.redeskewed += k == 0
+        return alignment, prepared
 
-    def _redeskew(self, pts, timestamps, span_s, pose_ns, new_pose) -> tuple[Alignment, object]:
-        """Deskew the sweep again with the motion from the last pose to its registered pose and
-        register it again from there (the adaptive threshold learns from the first pass only)."""
-        sweep = se3_power(invert(self._last_pose) @ new_pose, span_s * 1e9 / (pose_ns - self.track[-1].stamp_ns))
-        prepared = self._registration.prepare(self._preprocess(pts, timestamps, sweep))
-        self.redeskewed += 1
-        return self._registration.align(prepared, new_pose, refine=True), prepared
+    def _measured_sweep_motion(self, pts, timestamps, span_s, pose_ns, sweep_motion, new_pose) -> np.ndarray:
+        """The LiDAR motion (4, 4) over the sweep, measured: its translation from the last pose to
+        the registered one (scaled from the interval to the sweep's span); its rotation from the
+        orientations of the sweep's two halves in time, each deskewed with `sweep_motion`,
+        registered on its own from `new_pose` and taken at its middle time. A half's pose at its
+        middle hardly depends on the deskewing (its smear is symmetric about it), while the
+        registered pose at the sweep's end moves by half the deskewing's error, which the next
+        scan's motion would carry on: a robot whose yaw rate swings (the street at 2.5 m/s: 1.6 deg
+        per sweep, changing by up to 1.6 deg from one to the next) otherwise jitters by centimetres
+        along its path. The interval's rotation where a half is too small or its registration degenerate."""
+        motion = se3_power(invert(self._last_pose) @ new_pose, span_s * 1e9 / (pose_ns - self.track[-1].stamp_ns))
+        t0 = float(timestamps.min())
+        middles = []
+        for half in (timestamps < t0 + span_s / 2, timestamps >= t0 + span_s / 2):
+            if half.sum() < self.settings.min_points:
+                return motion
+            times = timestamps[half]
+            lo, hi = float(times.min()), float(times.max())
+            # The half deskewed to its own latest time, where the sweep's motion puts it from the end
+            cloud = self._registration.prepare(self._deskew(pts[half], times, se3_power(sweep_motion, (hi - lo) / span_s)))
+            guess = new_pose @ se3_power(sweep_motion, -(t0 + span_s - hi) / span_s)
+            alignment = self._registration.align(cloud, guess, refine=True)
+            if self._degenerate(alignment):
+                return motion
+            middles.append((alignment.pose @ se3_power(sweep_motion, -(hi - lo) / 2 / span_s), (lo + hi) / 2))
+        (first, t_first), (second, t_second) = middles
+        motion[:3, :3] = se3_power(invert(first) @ second, span_s / (t_second - t_first))[:3, :3]
+        return motion
 
     def _bad_scan(self, stamp_ns, pose_ns, prediction, n_points, start) -> ScanPose | None:
         why = f"{n_points} usable points (min_points={self.config.min_points})"

@@ -70,6 +70,7 @@ class GicpRegistration:
 
     def __init__(self, settings):
         self._voxel = settings.voxel_size
+        self.input_resolution = settings.voxel_size  # the finest the sweep is used at [m]
         self._map_voxel = settings.voxel_size * settings.map_voxel_factor
         self._neighbors = settings.gicp_neighbors
         self._horizon = settings.map_horizon
@@ -106,6 +107,7 @@ class KissRegistration:
     def __init__(self, settings):
         kiss = settings.kiss_config()
         self._voxel = settings.voxel_size
+        self.input_resolution = 0.5 * settings.voxel_size  # the map's cloud, the finest the sweep is used at [m]
         self._neighbors = settings.gicp_neighbors
         self._threads = settings.max_num_threads or len(os.sched_getaffinity(0))
         self._threshold = get_threshold_estimator(kiss)
