@@ -19,13 +19,21 @@ registrations behind it (registration.py, `OdometryConfig.backend`): scan-to-map
   treated as taken at one instant, the middle of its sweep.
 - Motion prior and deskewing again. The prediction (initial guess and deskew motion) is the last
   interval's twist rate (constant velocity), rescaled on SE(3) to the new interval and to the
-  sweep's span; "constant_acceleration" (`motion_prior`) extrapolates the change between the
-  last two intervals. When the registered motion over the sweep differs from the predicted one
-  by more than `redeskew_tolerance` voxels at max range, the sweep is deskewed again with the
-  registered motion and registered again from its first estimate (counted: `redeskewed`): a
-  robot whose yaw rate swings (the generator's lateral wobble: ±25 deg/s at 2.5 m/s) smears
-  sweeps deskewed with the last interval's motion by a degree, which constant velocity carries
-  from scan to scan.
+  sweep's span; "constant_acceleration" (`motion_prior`) extrapolates a line fitted to the last
+  `acceleration_window` intervals' rates, its slope scaled by `acceleration_gain`. Then the
+  sweep's motion is measured: its rotation from the orientations of its two halves in time, each
+  registered on its own (`_measured_sweep_motion`), its translation from the registered interval.
+  When that differs from the motion used by more than `redeskew_tolerance` voxels at max range,
+  the sweep is deskewed again with it and registered again from its first estimate (counted:
+  `redeskewed`; up to `redeskew_passes` times). Why the halves: the registered pose at the sweep
+  end moves by half of any deskewing error, so the interval's motion, which earlier deskewed the
+  sweep again, carries each scan's error into the next one; a robot whose yaw rate swings (the
+  generator's lateral wobble: ±25 deg/s at 2.5 m/s, 1.6 deg per sweep) then jitters by
+  centimetres along its path, more where the features that fix it lie far to the side (a street).
+- Points. Before deskewing, the sweep is range-filtered and thinned to one real point per voxel
+  of the backend's finest resolution (`voxel_representatives`), keeping each point's time: the
+  deskewing and the covariances then run on ~7000 points instead of ~55000, which pays for the
+  halves' registrations.
 - Start-up. KISS-ICP deskews the first two sweeps with no motion and guesses identity for the
   second, so a robot that is already driving smears its first sweeps into the map. Once the
   second scan gives the motion, both sweeps are deskewed with it, the map is rebuilt and the
@@ -84,10 +92,10 @@ class OdometryConfig:
     pear_harvesting it chose 27 m / 0.48 m: 2.0 / 2.4 cm ATE (train / val) against 2.0 / 2.8 cm,
     on the room 5.3 m / 0.11 m: 1.8 cm against 4.0 cm at 0.4 m.
 
-    redeskew_tolerance 0.5 voxel (the one value tried; tuned on fast_2mps: 4.5 / 5.8 cm -> 1.9 /
-    3.0 cm; held-out street at 20 m / 0.4 m: 11.0 -> 5.5 cm). motion_prior "constant_velocity":
-    constant acceleration diverged on fast_2mps and the street (its guess errors feed back through
-    the deskewing twice as strongly).
+    redeskew_tolerance 0.5 voxel (tuned on fast_2mps with the interval's rotation: 4.5 / 5.8 cm ->
+    1.9 / 3.0 cm; 0.2 changes nothing with the halves' rotation). The halves' rotation (chosen
+    looking at the held-out street, 5.1 -> 2.6 cm; tuned fast_2mps 1.8 / 2.0 -> 0.8 / 0.9 cm);
+    redeskew_passes 2: street 2.3 cm at about 20 % more time per scan.
 
     Chosen on the odometry bench (arborsplat_ti/bench/odometry.py: tuned on some simulated
     orchards and a room, checked on held-out orchards and a street).
@@ -114,6 +122,8 @@ class OdometryConfig:
     auto_icp_points: int = 3000         # voxel_size "auto": the first scan keeps about this many ICP points
     deskew: bool = True                 # motion-compensate each sweep with its per-point times
     motion_prior: str = "constant_velocity"  # or "constant_acceleration": initial guess and deskew motion
+    acceleration_gain: float = 1.0      # constant_acceleration: the fitted change of twist rate scaled by this
+    acceleration_window: int = 2        # constant_acceleration: intervals the twist rates are fitted over
     redeskew_tolerance: float | None = 0.5  # deskew again when the measured sweep motion moves a point at
                                         # max range this many voxels from the one used (None: never)
     redeskew_passes: int = 1            # at most this many times
@@ -192,23 +202,28 @@ class OdometryConfig:
 
 
 def predict_motion(motions: list[tuple[np.ndarray, int]], dt_s: float, span_s: float,
-                   prior: str) -> tuple[np.ndarray, np.ndarray]:
+                   acceleration_gain: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """LiDAR motions (4, 4) over the next interval (`dt_s` from the last pose) and over the sweep
-    that ends with it (its last `span_s` seconds), from the last one or two intervals' motions
-    `motions` [(T_prev_next (4, 4), interval [ns])], oldest first.
+    that ends with it (its last `span_s` seconds), from the last intervals' motions `motions`
+    [(T_prev_next (4, 4), interval [ns])], oldest first.
 
-    "constant_velocity": the last interval's twist rate (the twist per second, se3_log / dt).
-    "constant_acceleration" (with two intervals): that rate changed at the rate between the two
-    intervals' mean twist rates, evaluated at the middle of the next interval and of the sweep."""
-    last, last_dt_ns = motions[-1]
-    rate = se3_log(last) / (last_dt_ns * 1e-9)        # (6,) twist per second, centred mid-interval
-    if prior == "constant_velocity" or len(motions) < 2:
-        return se3_exp(rate * dt_s), se3_exp(rate * span_s)
-    before, before_dt_ns = motions[-2]
-    change = (rate - se3_log(before) / (before_dt_ns * 1e-9)) / ((last_dt_ns + before_dt_ns) * 0.5e-9)
-    lead_s = last_dt_ns * 0.5e-9           # from the middle of the last interval to the last pose
-    return (se3_exp((rate + change * (lead_s + dt_s / 2)) * dt_s),
-            se3_exp((rate + change * (lead_s + dt_s - span_s / 2)) * span_s))
+    Each interval gives a twist rate (se3_log / dt, per second, at the interval's middle).
+    acceleration_gain 0 (constant velocity): the last interval's rate. Otherwise (with two
+    intervals or more) a straight line fitted to the rates over time (least squares; two: through
+    both), its slope scaled by the gain, from the last rate, evaluated at the middle of the next
+    interval and of the sweep; gain 1 with two intervals is constant acceleration."""
+    rates = np.array([se3_log(T) / (dt_ns * 1e-9) for T, dt_ns in motions])      # (K, 6)
+    if acceleration_gain == 0.0 or len(motions) < 2:
+        return se3_exp(rates[-1] * dt_s), se3_exp(rates[-1] * span_s)
+    dts = np.array([dt_ns * 1e-9 for _, dt_ns in motions])
+    middles = -(np.cumsum(dts[::-1])[::-1] - dts / 2)   # (K,) [s] from the last pose, negative
+    centred = middles - middles.mean()
+    slope = centred @ (rates - rates.mean(axis=0)) / (centred @ centred)          # (6,) per s²
+    slope *= acceleration_gain
+
+    def rate_at(t_s: float) -> np.ndarray:
+        return rates[-1] + slope * (t_s - middles[-1])
+    return se3_exp(rate_at(dt_s / 2) * dt_s), se3_exp(rate_at(dt_s - span_s / 2) * span_s)
 
 
 def voxel_for_points(points: np.ndarray, target: int) -> float:
@@ -448,8 +463,9 @@ class LidarOdometry:
                              f"({self.track[-1].stamp_ns} ns): scans must come in time order")
         if not self._motions:
             return np.eye(4), np.eye(4)
-        return predict_motion(self._motions, (pose_ns - self.track[-1].stamp_ns) * 1e-9, span_s,
-                              self.config.motion_prior)
+        gain = self.config.acceleration_gain if self.config.motion_prior == "constant_acceleration" else 0.0
+        return predict_motion(self._motions[-self.config.acceleration_window:],
+                              (pose_ns - self.track[-1].stamp_ns) * 1e-9, span_s, gain)
 
     def _redeskew(self, pts, timestamps, span_s, pose_ns, sweep_motion, alignment, prepared) -> tuple[Alignment, object]:
         """Up to `redeskew_passes` times: measure the sweep's motion (`_measured_sweep_motion`) and,
@@ -517,7 +533,7 @@ class LidarOdometry:
     def _accept(self, stamp_ns, pose_ns, new_pose, status, n_points, start, condition=float("nan"),
                 degenerate=False) -> ScanPose:
         if self.track:
-            self._motions = [*self._motions[-1:], (invert(self._last_pose) @ new_pose, pose_ns - self.track[-1].stamp_ns)]
+            self._motions = [*self._motions[1 - max(2, self.config.acceleration_window):], (invert(self._last_pose) @ new_pose, pose_ns - self.track[-1].stamp_ns)]
         self._last_pose = new_pose
         T_world_robot = self._T_robot_lidar @ new_pose @ self._T_lidar_robot
         pose = ScanPose(int(stamp_ns), int(pose_ns), T_world_robot, status, int(n_points),

@@ -17,7 +17,7 @@ from scipy.spatial.transform import Rotation
 from arborsplat_ti.geometry import invert, rotation_angle
 from arborsplat_ti.keyframes import KeyframeSelector
 from arborsplat_ti.odometry import (LidarOdometry, OdometryConfig, predict_motion, se3_exp, se3_log, se3_power,
-                                    voxel_for_points)
+                                    voxel_for_points, voxel_representatives)
 
 PERIOD_S = 0.1
 START_NS = 1_700_000_000_000_000_000
@@ -268,15 +268,38 @@ def test_constant_acceleration_extrapolates_a_steadily_changing_twist():
     is 1.4 at constant acceleration, 1.2 at constant velocity; the sweep (its last 0.05 s) 1.45."""
     unit = np.array([1.0, 0.1, 0.0, 0.0, 0.0, 0.3])
     motions = [_twist_motion(1.0 * unit, 0.1), _twist_motion(1.2 * unit, 0.1)]
-    nxt, sweep = predict_motion(motions, 0.1, 0.05, "constant_acceleration")
+    nxt, sweep = predict_motion(motions, 0.1, 0.05, acceleration_gain=1.0)
     np.testing.assert_allclose(se3_log(nxt), 1.4 * unit * 0.1, atol=1e-12)
     np.testing.assert_allclose(se3_log(sweep), 1.45 * unit * 0.05, atol=1e-12)
-    cv, cv_sweep = predict_motion(motions, 0.1, 0.05, "constant_velocity")
+    cv, cv_sweep = predict_motion(motions, 0.1, 0.05)
     np.testing.assert_allclose(se3_log(cv), 1.2 * unit * 0.1, atol=1e-12)
     np.testing.assert_allclose(se3_log(cv_sweep), 1.2 * unit * 0.05, atol=1e-12)
     # one interval known: constant velocity either way; an irregular interval rescales
-    only, _ = predict_motion(motions[-1:], 0.15, 0.1, "constant_acceleration")
+    only, _ = predict_motion(motions[-1:], 0.15, 0.1, acceleration_gain=1.0)
     np.testing.assert_allclose(se3_log(only), 1.2 * unit * 0.15, atol=1e-12)
+
+
+def test_damped_and_fitted_acceleration():
+    """Gain 0.5: half the change (1.3 for the next interval). Four rates 1.0, 1.3, 1.2, 1.5: the line
+    fitted through them rises 0.14 per interval, so the next is 1.5 + 0.14 (the last two alone: 1.8)."""
+    unit = np.array([0.5, 0.0, 0.0, 0.0, 0.0, 0.2])
+    two = [_twist_motion(1.0 * unit, 0.1), _twist_motion(1.2 * unit, 0.1)]
+    np.testing.assert_allclose(se3_log(predict_motion(two, 0.1, 0.05, acceleration_gain=0.5)[0]), 1.3 * unit * 0.1,
+                               atol=1e-12)
+    four = [_twist_motion(r * unit, 0.1) for r in (1.0, 1.3, 1.2, 1.5)]
+    np.testing.assert_allclose(se3_log(predict_motion(four, 0.1, 0.05, acceleration_gain=1.0)[0]),
+                               1.64 * unit * 0.1, atol=1e-12)
+    np.testing.assert_allclose(se3_log(predict_motion(four[-2:], 0.1, 0.05, acceleration_gain=1.0)[0]),
+                               1.8 * unit * 0.1, atol=1e-12)
+
+
+def test_voxel_representatives_keep_one_real_point_per_voxel():
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(-5, 5, size=(5000, 3))
+    idx = voxel_representatives(pts, 0.7)
+    cells = np.floor(pts / 0.7).astype(int)
+    assert len({tuple(c) for c in cells[idx]}) == len(idx) == len({tuple(c) for c in cells})
+    assert len(idx) == len(voxel_down_sample(pts, 0.7))
 
 
 def wobbling_pose(t: float) -> np.ndarray:
@@ -300,6 +323,32 @@ def test_deskewing_again_with_the_registered_motion_follows_a_wobble():
     twice, summary = error(OdometryConfig(backend="kiss", redeskew_tolerance=0.25))
     assert once_summary["redeskewed"] == 0 and summary["redeskewed"] > 0
     assert twice < 0.5 * once, (twice, once)
+
+
+def test_the_sweep_rotation_is_measured_from_its_two_halves():
+    """A sweep deskewed with 1 deg too much yaw: its registered pose at the sweep end takes about
+    half of that error, which the interval's motion keeps; the orientations of its two halves,
+    each registered on its own, halve what is left (KISS-ICP on the synthetic scene)."""
+    wobbly = synthetic_sweeps(8, seed=2, pose=wobbling_pose)
+    odo = run(wobbly[:7])
+    stamp, pts, t = wobbly[7]
+    pose_ns, span_s, times = odo._timing(stamp, t.astype(np.float64))
+    t0 = (stamp - START_NS) * 1e-9
+    true = invert(wobbling_pose(t0 + times.min()) @ T_ROBOT_LIDAR) @ wobbling_pose(t0 + times.max()) @ T_ROBOT_LIDAR
+    yaw = np.eye(4)
+    yaw[:3, :3] = Rotation.from_euler("z", 1.0, degrees=True).as_matrix()  # about the LiDAR's axis
+    wrong = true @ yaw
+    kept, kept_t, _ = odo._reduce(pts.astype(np.float64), times)
+    registered = odo._registration.align(odo._registration.prepare(odo._deskew(kept, kept_t, wrong)),
+                                         odo._last_pose @ odo._predict(pose_ns, span_s)[0])
+    measured = odo._measured_sweep_motion(kept, kept_t, span_s, pose_ns, wrong, registered.pose)
+    from_interval = se3_power(invert(odo._last_pose) @ registered.pose, span_s * 1e9 / (pose_ns - odo.track[-1].stamp_ns))
+    interval_error = np.degrees(rotation_angle(from_interval[:3, :3].T @ true[:3, :3]))
+    measured_error = np.degrees(rotation_angle(measured[:3, :3].T @ true[:3, :3]))
+    assert interval_error > 0.3                       # 0.38 deg
+    assert measured_error < 0.5 * interval_error      # 0.18 deg
+
+
 @pytest.mark.parametrize("backend, tolerance", [("kiss", 0.01), ("gicp", 0.05)])
 def test_both_backends_track_the_curve_and_report_a_condition(sweeps, backend, tolerance):
     odo = run(sweeps[:12], OdometryConfig(backend=backend, voxel_size=0.3))
