@@ -21,8 +21,9 @@ registrations behind it (registration.py, `OdometryConfig.backend`): scan-to-map
   interval's twist rate (constant velocity), rescaled on SE(3) to the new interval and to the
   sweep's span; "constant_acceleration" (`motion_prior`) extrapolates a line fitted to the last
   `acceleration_window` intervals' rates, its slope scaled by `acceleration_gain`. Then the
-  sweep's motion is measured: its rotation from the orientations of its two halves in time, each
-  registered on its own (`_measured_sweep_motion`), its translation from the registered interval.
+  sweep's motion is measured: its turn about the LiDAR's spin axis from the orientations of its
+  two halves in time, each registered on its own (`_measured_sweep_motion`), its translation and
+  tilt from the registered interval.
   When that differs from the motion used by more than `redeskew_tolerance` voxels at max range,
   the sweep is deskewed again with it and registered again from its first estimate (counted:
   `redeskewed`; up to `redeskew_passes` times). Why the halves: the registered pose at the sweep
@@ -122,8 +123,8 @@ class OdometryConfig:
     auto_icp_points: int = 3000         # voxel_size "auto": the first scan keeps about this many ICP points
     deskew: bool = True                 # motion-compensate each sweep with its per-point times
     motion_prior: str = "constant_velocity"  # or "constant_acceleration": initial guess and deskew motion
-    acceleration_gain: float = 1.0      # constant_acceleration: the fitted change of twist rate scaled by this
-    acceleration_window: int = 2        # constant_acceleration: intervals the twist rates are fitted over
+    acceleration_gain: float = 0.5      # constant_acceleration: the fitted change of twist rate scaled by this
+    acceleration_window: int = 4        # constant_acceleration: intervals the twist rates are fitted over
     redeskew_tolerance: float | None = 0.5  # deskew again when the measured sweep motion moves a point at
                                         # max range this many voxels from the one used (None: never)
     redeskew_passes: int = 1            # at most this many times
@@ -159,6 +160,10 @@ class OdometryConfig:
             raise ValueError(f"motion_prior must be one of {MOTION_PRIORS}, got {self.motion_prior!r}")
         if self.redeskew_tolerance is not None and not self.redeskew_tolerance >= 0:
             raise ValueError(f"redeskew_tolerance must be >= 0 or None, got {self.redeskew_tolerance}")
+        if not 0.0 <= self.acceleration_gain <= 1.0:
+            raise ValueError(f"acceleration_gain must be in [0, 1], got {self.acceleration_gain}")
+        if self.acceleration_window < 2:
+            raise ValueError(f"acceleration_window must be >= 2, got {self.acceleration_window}")
         if self.redeskew_passes < 1:
             raise ValueError(f"redeskew_passes must be >= 1, got {self.redeskew_passes}")
         if self.bad_scan not in BAD_SCAN_POLICIES:
@@ -478,22 +483,25 @@ class LidarOdometry:
             if np.linalg.norm(off[:3, 3]) + rotation_angle(off[:3, :3]) * self.settings.max_range \
                     <= self.settings.redeskew_tolerance * self.settings.voxel_size:
                 break
-            sweep_motion = measured
-            prepared = self._registration.prepare(self._deskew(pts, timestamps, sweep_motion))
-            alignment = self._registration.align(prepared, alignment.pose, refine=True)
+            cloud = self._registration.prepare(self._deskew(pts, timestamps, measured))
+            again = self._registration.align(cloud, alignment.pose, refine=True)
+            sweep_motion, prepared, alignment = measured, cloud, again
             self.redeskewed += k == 0
         return alignment, prepared
 
     def _measured_sweep_motion(self, pts, timestamps, span_s, pose_ns, sweep_motion, new_pose) -> np.ndarray:
-        """The LiDAR motion (4, 4) over the sweep, measured: its translation from the last pose to
-        the registered one (scaled from the interval to the sweep's span); its rotation from the
-        orientations of the sweep's two halves in time, each deskewed with `sweep_motion`,
-        registered on its own from `new_pose` and taken at its middle time. A half's pose at its
-        middle hardly depends on the deskewing (its smear is symmetric about it), while the
-        registered pose at the sweep's end moves by half the deskewing's error, which the next
-        scan's motion would carry on: a robot whose yaw rate swings (the street at 2.5 m/s: 1.6 deg
-        per sweep, changing by up to 1.6 deg from one to the next) otherwise jitters by centimetres
-        along its path. The interval's rotation where a half is too small or its registration degenerate."""
+        """The LiDAR motion (4, 4) over the sweep, measured: its translation and its tilt from the
+        last pose to the registered one (scaled from the interval to the sweep's span); its turn
+        about the LiDAR's spin axis (z) from the orientations of the sweep's two halves in time,
+        each deskewed with `sweep_motion`, registered on its own from `new_pose` and taken at its
+        middle time. A half's pose at its middle hardly depends on the deskewing (its smear is
+        symmetric about it), while the registered pose at the sweep's end moves by half the
+        deskewing's error, which the next scan's motion would carry on: a robot whose yaw rate
+        swings (the street at 2.5 m/s: 1.6 deg per sweep, changing by up to 1.6 deg from one to the
+        next) otherwise jitters by centimetres along its path. Only the turn about the spin axis:
+        a half sees the ground on one side, so its tilt trades against its height (the bench's
+        32-beam orchard with 13 m range: 0.8 -> 1.9 cm with the halves' whole rotation). The
+        interval's rotation where a half is too small or its registration degenerate."""
         motion = se3_power(invert(self._last_pose) @ new_pose, span_s * 1e9 / (pose_ns - self.track[-1].stamp_ns))
         t0 = float(timestamps.min())
         middles = []
@@ -510,7 +518,9 @@ class LidarOdometry:
                 return motion
             middles.append((alignment.pose @ se3_power(sweep_motion, -(hi - lo) / 2 / span_s), (lo + hi) / 2))
         (first, t_first), (second, t_second) = middles
-        motion[:3, :3] = se3_power(invert(first) @ second, span_s / (t_second - t_first))[:3, :3]
+        halves = se3_power(invert(first) @ second, span_s / (t_second - t_first))[:3, :3]
+        about_spin_axis = Rotation.from_matrix(motion[:3, :3].T @ halves).as_rotvec()[2]
+        motion[:3, :3] = motion[:3, :3] @ Rotation.from_rotvec([0.0, 0.0, about_spin_axis]).as_matrix()
         return motion
 
     def _bad_scan(self, stamp_ns, pose_ns, prediction, n_points, start) -> ScanPose | None:

@@ -42,6 +42,7 @@ class Variant:
     frames: int                # train scans (a space: its only traversal)
     val_frames: int = 0        # orchards: val scans
     options: SimOptions = field(default_factory=SimOptions)
+    seed: int = 0              # the generator's (scene, route wobble)
 
 
 FOREIGN = SimOptions(lidar_beams=32, crown="ellipsoid", crown_roughness_m=0.15)
@@ -63,6 +64,10 @@ VARIANTS = [
             SimOptions(row_spacing_m=2.8, turn_radius_m=0.9)),
     Variant("slow_0.5mps", "held-out", "pear_dormancy", 120, 60, SimOptions(speed_mps=0.5)),
     Variant("street", "held-out", "street", 150),
+    # Held out from the halves' deskewing, which was chosen looking at the street above: another
+    # street (buildings, cars, wobble phases) and 62 m, through its left turn (seeds 1, 3, 4 and 5
+    # park a car of the crossing street on the route).
+    Variant("street_seed2_turn", "held-out", "street", 250, seed=2),
 ]
 BY_NAME = {v.name: v for v in VARIANTS}
 
@@ -78,14 +83,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def _key(v: Variant) -> str:
     spec = {**asdict(v), "generator": GENERATOR_VERSION}
     spec.pop("role")
+    if spec["seed"] == 0:
+        spec.pop("seed")   # the keys of the variants made before seeds were a field
     return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def _simulate(v: Variant, path: Path) -> None:
     """Simulate the variant's scans and write, per traversal, one npz: points (M, 3), t (M,),
     counts (S,), scan_ns (S,), camera_ns (F,), gt (F, 4, 4) T_world_robot at the camera stamps."""
-    world = (SpaceWorld(v.scene, v.frames) if v.scene in SPACES else
-             SimWorld.lidar_only(v.scene, v.frames, v.val_frames, seed=0, options=v.options))
+    world = (SpaceWorld(v.scene, v.frames, seed=v.seed) if v.scene in SPACES else
+             SimWorld.lidar_only(v.scene, v.frames, v.val_frames, seed=v.seed, options=v.options))
     out = {}
     for i, trav in enumerate(world.traversals):
         scans = [world.scan(i, j) for j in range(trav.frames)]
