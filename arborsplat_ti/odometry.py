@@ -278,9 +278,20 @@ def _hat(w: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
 
 
+def so3_log(R: np.ndarray) -> np.ndarray:
+    """The rotation vector (3,) [rad] of a rotation matrix R (3, 3). Closed form (scipy's
+    Rotation.from_matrix costs ~0.3 ms a call, a dozen calls a scan); scipy near pi, where the
+    closed form loses the axis."""
+    th = float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+    if th > np.pi - 1e-3:
+        return Rotation.from_matrix(R).as_rotvec()
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    return (0.5 if th < 1e-8 else th / (2.0 * np.sin(th))) * w
+
+
 def se3_log(T: np.ndarray) -> np.ndarray:
     """The twist (6,) = (rho, phi) [m, rad] of a rigid transform T (4, 4): T = se3_exp(log)."""
-    phi = Rotation.from_matrix(T[:3, :3]).as_rotvec()
+    phi = so3_log(T[:3, :3])
     th = float(np.linalg.norm(phi))
     K = _hat(phi)
     if th < 1e-6:  # series expansion of V⁻¹
@@ -300,7 +311,8 @@ def se3_exp(xi: np.ndarray) -> np.ndarray:
     else:
         V = np.eye(3) + (1 - np.cos(th)) / th ** 2 * K + (th - np.sin(th)) / th ** 3 * (K @ K)
     out = np.eye(4)
-    out[:3, :3] = Rotation.from_rotvec(phi).as_matrix()
+    out[:3, :3] = np.eye(3) + (np.sin(th) / th if th > 1e-8 else 1.0) * K \
+        + ((1 - np.cos(th)) / th ** 2 if th > 1e-8 else 0.5) * (K @ K)       # Rodrigues
     out[:3, 3] = V @ rho
     return out
 
@@ -519,8 +531,8 @@ class LidarOdometry:
             middles.append((alignment.pose @ se3_power(sweep_motion, -(hi - lo) / 2 / span_s), (lo + hi) / 2))
         (first, t_first), (second, t_second) = middles
         halves = se3_power(invert(first) @ second, span_s / (t_second - t_first))[:3, :3]
-        about_spin_axis = Rotation.from_matrix(motion[:3, :3].T @ halves).as_rotvec()[2]
-        motion[:3, :3] = motion[:3, :3] @ Rotation.from_rotvec([0.0, 0.0, about_spin_axis]).as_matrix()
+        about_spin_axis = so3_log(motion[:3, :3].T @ halves)[2]
+        motion[:3, :3] = motion[:3, :3] @ se3_exp(np.array([0.0, 0.0, 0.0, 0.0, 0.0, about_spin_axis]))[:3, :3]
         return motion
 
     def _bad_scan(self, stamp_ns, pose_ns, prediction, n_points, start) -> ScanPose | None:

@@ -248,6 +248,12 @@ def test_auto_settings_follow_the_first_scan_and_explicit_values_win(sweeps):
         OdometryConfig(backend="ndt")
     with pytest.raises(ValueError, match="motion_prior"):
         OdometryConfig(motion_prior="imu")
+    with pytest.raises(ValueError, match="acceleration_gain"):
+        OdometryConfig(acceleration_gain=1.5)
+    with pytest.raises(ValueError, match="acceleration_window"):
+        OdometryConfig(acceleration_window=1)
+    with pytest.raises(ValueError, match="redeskew_passes"):
+        OdometryConfig(redeskew_passes=0)
 
 
 def test_voxel_for_points_finds_the_spacing_of_a_grid():
