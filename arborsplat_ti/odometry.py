@@ -127,7 +127,7 @@ class OdometryConfig:
     acceleration_window: int = 4        # constant_acceleration: intervals the twist rates are fitted over
     redeskew_tolerance: float | None = 0.5  # deskew again when the measured sweep motion moves a point at
                                         # max range this many voxels from the one used (None: never)
-    redeskew_passes: int = 1            # at most this many times
+    redeskew_passes: int = 2            # at most this many times
     map_voxel_factor: float = 3.0       # gicp: map voxel / voxel_size
     gicp_neighbors: int = 10            # gicp: neighbours of each point's covariance
     gicp_max_distance_factor: float = 1.0  # gicp: largest match distance / map voxel
