@@ -1,7 +1,7 @@
 """LiDAR odometry: scan-to-map registration of every sweep (paper Sec. III, steps 1-2 of Fig. 1).
 
 `LidarOdometry.register` follows KISS-ICP's `KissICP.register_frame` step by step (clean, predict,
-deskew, range filter, register against the local map, update the map), with one of two
+range filter, deskew, register against the local map, update the map), with one of two
 registrations behind it (registration.py, `OdometryConfig.backend`): scan-to-map VGICP
 (small_gicp, the default) or KISS-ICP's point-to-point ICP. What differs from KISS-ICP:
 
@@ -94,9 +94,23 @@ class OdometryConfig:
     on the room 5.3 m / 0.11 m: 1.8 cm against 4.0 cm at 0.4 m.
 
     redeskew_tolerance 0.5 voxel (tuned on fast_2mps with the interval's rotation: 4.5 / 5.8 cm ->
-    1.9 / 3.0 cm; 0.2 changes nothing with the halves' rotation). The halves' rotation (chosen
-    looking at the held-out street, 5.1 -> 2.6 cm; tuned fast_2mps 1.8 / 2.0 -> 0.8 / 0.9 cm);
-    redeskew_passes 2: street 2.3 cm at about 20 % more time per scan.
+    1.9 / 3.0 cm; 0.2 changes nothing with the halves' turn). The halves' turn about the spin axis
+    was chosen looking at the held-out street (5.1 -> 2.5 cm; tuned fast_2mps 1.8 / 2.0 -> 0.8 /
+    0.9 cm, the rest within 0.2 cm), redeskew_passes 2 looking at the second street (seed 2,
+    through its turn: 11.1 cm before, 6.7 with one pass, 4.7 with two; the other variants within
+    0.1 cm of one pass). A second pass runs only where the first deskewed again: 2-6 of 120
+    scans on the orchards at 1 m/s, most on the streets.
+
+    motion_prior "constant_velocity". "constant_acceleration" as the paper's DLO (a second-order
+    prior), undamped (acceleration_gain 1 over 2 intervals), diverged on fast_2mps (val 42 m),
+    the 0.9 m turns (val 13.5 m) and the street (4 km): it extrapolates the difference of two
+    noisy interval motions. Damped, gain 0.5 over 4 intervals (the best of gain 0.5 / 1 with 2 /
+    4 intervals on street, fast_2mps, narrow_rows_tight_turn), against constant velocity, both
+    with the halves' turn and two passes (ATE train / val, cm): street 3.0 vs 2.6, second street
+    6.0 vs 4.7, fast_2mps 0.9 / 0.9 vs 0.9 / 0.9, narrow_rows_tight_turn 1.2 / 1.2 vs 1.7 / 0.9,
+    pear_harvesting 1.2 / 1.5 vs 0.7 / 0.8, apple_harvesting 1.0 / 1.1 vs 0.7 / 0.8,
+    ellipsoid_32beam 0.8 / 0.7 vs 0.8 / 0.7: it helps only on the tight turns' train pass, so it
+    stays selectable, not the default.
 
     Chosen on the odometry bench (arborsplat_ti/bench/odometry.py: tuned on some simulated
     orchards and a room, checked on held-out orchards and a street).
