@@ -121,6 +121,12 @@ def test_a_failed_run_is_reported_the_others_go_on_and_a_study_resumes(tmp_path,
     attempts.clear()
     again = study.run_study(_planned(tmp_path, 3), None, None, StudyRunner(), lines.append)
     assert attempts == [1] and again.skipped == 2 and again.failed
+    # once every run is finished, a study on Ray skips them all and starts no cluster
+    (tmp_path / "seed1").mkdir(exist_ok=True)
+    (tmp_path / "seed1" / "metrics.json").write_text("{}")
+    monkeypatch.setattr(study, "_run_on_ray", lambda *a: pytest.fail("a cluster was started"))
+    done = study.run_study(_planned(tmp_path, 3), None, None, StudyRunner("local"), lines.append)
+    assert done.skipped == 3 and not done.failed
 
 
 def test_progress_time_left_from_the_runs_done_and_the_runs_at_once():
@@ -166,9 +172,6 @@ def test_a_tiny_study_gives_the_same_tables_in_sequence_and_on_ray(tiny, tmp_pat
     assert tables["sequential"] == tables["ray"]
     (row,) = [ln for ln in tables["ray"].splitlines() if ln.startswith("| apple_dormancy |")]
     assert row.endswith("| 1 |") and "[" in row       # the fused cloud's gain, with its interval
-    # done: a second invocation skips it (and starts no cluster)
-    res = _experiments_cli(*args, "--out", tmp_path / "ray", "--ray")
-    assert res.returncode == 0 and "0 run(s) done, 1 finished before" in res.stderr
 
 
 SMALL = ["mapper.render_width=64", "mapper.render_height=40", "mapper.label_width=64", "mapper.label_height=40",

@@ -171,7 +171,7 @@ def test_a_serpentine_route_drives_every_alley_between_the_rows():
     # the middle alleys are driven along the whole row, the last as far as the first leg
     assert x[-1] == pytest.approx(0.0, abs=1.0)
     # a generated serpentine: six rows of trees, the route turning around the rows' start
-    world = SimWorld.lidar_only("pear_dormancy", 300, 2, options=SimOptions(alleys=3))
+    world = SimWorld.lidar_only("pear_dormancy", 100, 2, options=SimOptions(alleys=3))
     assert sorted(set(world.orchard.truth.tree_row)) == list(range(6))
     assert world.layout.route_x_range[0] < world.layout.x_start
 
