@@ -108,6 +108,29 @@ def test_active_dormant_swap_is_lossless_and_exact(spilled, tmp_path):
         assert {p.name for p in (tmp_path / "dormant").glob("*.pt")} == {b.file for b in store.dormant.blocks}
 
 
+def test_a_spilled_block_a_keyframe_meets_is_read_once_and_stays_in_ram(tmp_path, monkeypatch):
+    from arborsplat_ti.mapping.dormant import DormantSet
+
+    rows = _grid_store(n=500).all_rows()
+    dormant = DormantSet(0.1, tmp_path / "dormant", ram_budget_bytes=0)
+    dormant.add(rows, torch.arange(len(rows)))
+    (block,) = dormant.blocks
+    assert block.rows is None and block.file is not None             # spilled at once
+    dormant.ram_budget_bytes = float("inf")                          # room for it now
+    reads = []
+    real_load = torch.load
+    monkeypatch.setattr(torch, "load", lambda *a, **k: reads.append(1) or real_load(*a, **k))
+    box = [("view", np.full(3, -100), np.full(3, 100))]
+    for _ in range(3):                                               # three keyframes meet it, none take rows
+        back, tested = dormant.take_returning(box, lambda r, k, met: torch.zeros(len(r), dtype=torch.bool))
+        assert back == [] and tested == 1
+    assert len(reads) == 1 and dormant.blocks[0].rows is not None
+    assert torch.equal(dormant.blocks[0].rows.ids, rows.ids)
+    dormant.ram_budget_bytes = 0                                     # over budget: dropped, its file kept
+    dormant.take_returning([], lambda r, k, met: None)
+    assert dormant.blocks[0].rows is None and dormant.blocks[0].file == block.file
+
+
 def test_visible_space_activates_what_the_keyframe_sees():
     """A camera at the origin looking down +z at a wall 4 m away (left half) and sky (right half):
     Gaussians in front of the wall, within its noise margin, or against the sky are seen; those

@@ -6,7 +6,8 @@ A block is the Gaussians one deactivation moved out together (rows, Adam moments
 box and the scale stay in RAM for every block (about 100 B a block); the rows of a spilled block
 live in SPILL_DIR/<token>-<n>.pt (torch.save, tensors only) and are read back only when a keyframe
 or a rendered view meets its box. Past `ram_budget_bytes` of in-RAM rows, the blocks a keyframe
-met longest ago are spilled first, so the region around the robot stays in RAM.
+met longest ago are spilled first, so the region around the robot stays in RAM: a spilled block a
+keyframe meets is read back into RAM once and stays there while it is among the recently met.
 
 Files are immutable, and with a spill folder every block gets one, once: a checkpoint writes the
 files of blocks that have none yet and then names files only (so a checkpoint costs the active
@@ -104,7 +105,11 @@ class DormantSet:
                 kept.append(b)
                 continue
             tested += 1
-            rows, keys = self._rows_of(b)
+            # a block a keyframe meets stays in RAM (read from its file once, not at every keyframe
+            # that meets it); the budget spills the blocks met longest ago, and a block that keeps
+            # its file is spilled again for free
+            b.rows, b.keys = self._rows_of(b)
+            rows, keys = b.rows, b.keys
             back = returns(rows, keys, met)
             if not back.any():
                 b.last_met = self.activations
