@@ -32,6 +32,9 @@ from pathlib import Path
 # torch's OpenMP workers otherwise spin after each op and steal the cores from Taichi's threads
 # (tests/conftest.py does the same); must be set before torch loads.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# Taichi prints a version banner on stdout when imported; stdout is the commands' output (the
+# benchmarks' JSON, tables), so the banner is off unless asked for (taichi/_lib/utils.py reads it).
+os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "false")
 
 # What each offline study runs and on which poses by default (map: everything, odometry poses).
 STUDIES = {

@@ -34,3 +34,10 @@ def test_tenths_of_a_route():
     assert t["keyframe_s_median"] == {"first_tenth": 1.0, "middle_tenth": 2.0, "last_tenth": 3.0}
     assert t["last_over_first"] == pytest.approx(3.0)
     assert _tenths([5.0, 7.0])["keyframe_s_median"] == {"first_tenth": 5.0, "middle_tenth": 7.0, "last_tenth": 7.0}
+
+
+def test_a_benchmark_prints_only_its_json():
+    # the Taichi banner would go to stdout on import; a benchmark's stdout is its JSON
+    res = subprocess.run([sys.executable, "-m", "arborsplat_ti.cli", "bench", "raster", "--help"],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0 and "[Taichi]" not in res.stdout + res.stderr
