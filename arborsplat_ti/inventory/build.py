@@ -32,7 +32,7 @@
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -55,6 +55,15 @@ class LabelledPoints:
     labels: np.ndarray              # (N,) uint8 class ids
     spacing_m: float                # typical distance between neighbours (voxel size for the cloud)
     observations: np.ndarray | None = None   # (N,) keyframes that saw each point; None: not known
+
+    _xy_tree: cKDTree | None = field(default=None, repr=False, compare=False)
+
+    def within(self, xy: np.ndarray, radius_m: float) -> np.ndarray:
+        """Indices of the points within `radius_m` of the vertical axis at `xy` (2,) (a ground-plane
+        tree, built once: a query per candidate does not scan the whole route's points)."""
+        if self._xy_tree is None:
+            self._xy_tree = cKDTree(self.xyz[:, :2])
+        return np.asarray(self._xy_tree.query_ball_point(xy, radius_m), np.int64)
 
     def of(self, cls: int, min_observations: int = 0) -> np.ndarray:
         keep = self.labels == cls
@@ -161,11 +170,11 @@ def _column_votes(points: list[LabelledPoints], xy: np.ndarray, ground_z: float,
     leader (canopy), above a post's foot the post (trellis)."""
     canopy = trellis = 0
     for pts in points:
-        near = np.linalg.norm(pts.xyz[:, :2] - xy, axis=1) <= cfg.column_radius_m
-        h = pts.xyz[:, 2] - ground_z
-        band = near & (h > cfg.trunk_max_height_m) & (h <= cfg.column_top_m)
-        canopy += int((pts.labels[band] == CANOPY).sum())
-        trellis += int((pts.labels[band] == TRELLIS).sum())
+        near = pts.within(xy, cfg.column_radius_m)
+        h = pts.xyz[near, 2] - ground_z
+        labels = pts.labels[near][(h > cfg.trunk_max_height_m) & (h <= cfg.column_top_m)]
+        canopy += int((labels == CANOPY).sum())
+        trellis += int((labels == TRELLIS).sum())
     return canopy, trellis
 
 
@@ -190,8 +199,8 @@ def _separate(trunks: list[TrunkCandidate], posts: Table, points: list[LabelledP
         if canopy >= trellis and (canopy > 0 or not near.any()):
             trees.append(trunk)
         elif not len(post_xy) or np.linalg.norm(post_xy - xy, axis=1).min() >= cfg.post_min_spacing_m:
-            top = max(p.xyz[(p.labels == TRELLIS) & (np.linalg.norm(p.xyz[:, :2] - xy, axis=1) <= cfg.column_radius_m),
-                            2].max(initial=-np.inf) for p in points)
+            top = max(p.xyz[near_idx[p.labels[near_idx] == TRELLIS], 2].max(initial=-np.inf)
+                      for p in points for near_idx in [p.within(xy, cfg.column_radius_m)])
             new_posts.append([*xy, gz, top - gz + 0.5 * points[0].spacing_m])
     extra = np.array(new_posts).reshape(-1, 4)
     kept = {c: np.concatenate([posts[c], extra[:, k]]) for c, k in (("x", 0), ("y", 1), ("z", 2), ("height_m", 3))}
