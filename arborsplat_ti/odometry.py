@@ -349,7 +349,7 @@ class LidarOdometry:
         self._deskewer = None           # KISS-ICP's deskewing, once settings exist
         self._registration = None       # the backend (registration.py), once settings exist
         self._last_pose = np.eye(4)     # T_odom_lidar at the last pose stamp
-        self._motions: list[tuple[np.ndarray, int]] = []  # (LiDAR motion, interval [ns]) of the last two intervals
+        self._motions: list[tuple[np.ndarray, int]] = []  # (LiDAR motion, interval [ns]) of the last acceleration_window intervals
         self._first_sweep: tuple | None = None  # (points, times, span) of the first sweep, until the second
         self.track: list[ScanPose] = []
         self.not_deskewed = 0           # scans whose per-point times have no spread (not deskewed)
@@ -495,7 +495,7 @@ class LidarOdometry:
         if not self._motions:
             return np.eye(4), np.eye(4)
         gain = self.config.acceleration_gain if self.config.motion_prior == "constant_acceleration" else 0.0
-        return predict_motion(self._motions[-self.config.acceleration_window:],
+        return predict_motion(self._motions,
                               (pose_ns - self.track[-1].stamp_ns) * 1e-9, span_s, gain)
 
     def _redeskew(self, pts, timestamps, span_s, pose_ns, sweep_motion, alignment, prepared) -> tuple[Alignment, object]:
@@ -569,7 +569,8 @@ class LidarOdometry:
     def _accept(self, stamp_ns, pose_ns, new_pose, status, n_points, start, condition=float("nan"),
                 degenerate=False) -> ScanPose:
         if self.track:
-            self._motions = [*self._motions[1 - max(2, self.config.acceleration_window):], (invert(self._last_pose) @ new_pose, pose_ns - self.track[-1].stamp_ns)]
+            interval = (invert(self._last_pose) @ new_pose, pose_ns - self.track[-1].stamp_ns)
+            self._motions = [*self._motions, interval][-self.config.acceleration_window:]
         self._last_pose = new_pose
         T_world_robot = self._T_robot_lidar @ new_pose @ self._T_lidar_robot
         pose = ScanPose(int(stamp_ns), int(pose_ns), T_world_robot, status, int(n_points),

@@ -129,9 +129,7 @@ def _dormant(summary: dict) -> dict:
 def run(args) -> dict:
     if not args.length_m > 0:
         raise ValueError(f"--length-m must be positive, got {args.length_m}")
-    alleys = args.alleys if args.alleys is not None else alleys_for(args.length_m)
-    if alleys < 2:
-        raise ValueError(f"--alleys must be at least 2, got {alleys}")
+    alleys = args.alleys if args.alleys is not None else alleys_for(args.length_m)   # generate checks it
     seq = _sequence(args, alleys)
     with tempfile.TemporaryDirectory(prefix="bench_route_") as tmp:
         run_dir = Path(tmp) / "run"
