@@ -67,3 +67,20 @@ def test_keyframes_far_apart_or_sharing_nothing_do_not_vote():
     away.T_world_cam[:3, :3] = np.diag([-1.0, 1.0, -1.0])
     voted, n = vote_labels([_view(0.0, wrong, depth), away], 0)
     assert (n == 1).all() and (voted[5:8, 8:12] == TRUNK).all()
+
+
+def test_only_the_keyframes_sharing_most_of_the_view_vote():
+    from arborsplat_ti.evaluation.multiview import MAX_VOTERS
+
+    depth, right = _wall()
+    wrong = right.copy()
+    wrong[5:8, 8:12] = TRUNK
+    all_trunk = right.copy()
+    all_trunk[3:] = TRUNK
+    # MAX_VOTERS views close by that see the wall right, and as many farther along it that read all
+    # of it as trunk: the far ones share less of view 0 (it slides out of their image), are left out
+    near = [_view(0.05 * (k + 1), right, depth) for k in range(MAX_VOTERS)]
+    farther = [_view(1.0 + 0.02 * k, all_trunk, depth) for k in range(MAX_VOTERS)]
+    voted, n = vote_labels([_view(0.0, wrong, depth), *farther, *near], 0)
+    assert n.max() == MAX_VOTERS + 1
+    assert (voted[5:8, 8:12] == GROUND).all()

@@ -17,9 +17,11 @@ of the same surface can correct.
 
 Keyframes farther apart than `MAX_BASELINE_M` (the mapper's far plane) share at most surfaces
 beyond the range anything is mapped from; leaving those pairs out keeps the vote linear in the
-route's keyframes instead of quadratic (a 500 m route has ~500 keyframes: 250k pairs); of the
-rest, a pair whose probe pixels (every `PROBE_STRIDE`th) none land seen in the other keyframe is
-skipped without projecting the whole image (neighbouring alleys, views facing away).
+route's keyframes instead of quadratic (a 500 m route has ~500 keyframes: 250k pairs). Of the
+rest, each keyframe's probe pixels (every `PROBE_STRIDE`th) are projected first, and only the
+`MAX_VOTERS` keyframes that see most of them vote on the whole image: on a serpentine the
+neighbouring alleys are within the baseline and see a little through the rows, and without the
+cap each keyframe's cost grew with how many alleys lie within 20 m (a 500 m route: > 12 min).
 """
 from __future__ import annotations
 
@@ -35,7 +37,8 @@ from .semantic import ConfusionMatrix
 from .trajectory import read_tum
 
 MAX_BASELINE_M = 20.0
-PROBE_STRIDE = 37      # every 37th pixel (~1000 at 240x150) first: a pair that shares none is skipped
+PROBE_STRIDE = 37      # every 37th pixel (~1000 at 240x150) first: they rank the candidate voters
+MAX_VOTERS = 16        # keyframes voting on a keyframe besides itself: those that see most probes
 
 
 @dataclass
@@ -103,13 +106,16 @@ def vote_labels(views: list[VoteView], i: int, rel_tol: float = 0.05, abs_tol_m:
     n_views = has_own.astype(np.int64)
     depth = src.depth_m.reshape(-1).astype(np.float64)
     probe = slice(None, None, PROBE_STRIDE)
+    shared = []                                     # (probe pixels seen, j) of the candidate voters
     for j, dst in enumerate(views):
         if j == i or np.linalg.norm(dst.T_world_cam[:3, 3] - src.T_world_cam[:3, 3]) > MAX_BASELINE_M:
             continue
-        if len(_votes_from(src, dst, rays[probe], depth[probe], rel_tol, abs_tol_m)[0]) == 0:
-            continue                   # sees none of the probed pixels: another stretch of the route
-        idx, lab = _votes_from(src, dst, rays, depth, rel_tol, abs_tol_m)
-        np.add.at(counts, (idx, lab.astype(np.int64)), 1.0)
+        n_seen = len(_votes_from(src, dst, rays[probe], depth[probe], rel_tol, abs_tol_m)[0])
+        if n_seen:                     # none: another stretch of the route, or facing away
+            shared.append((n_seen, j))
+    for _, j in sorted(shared, key=lambda s: (-s[0], s[1]))[:MAX_VOTERS]:
+        idx, lab = _votes_from(src, views[j], rays, depth, rel_tol, abs_tol_m)
+        counts += np.bincount(idx * NUM_CLASSES + lab, minlength=counts.size).reshape(counts.shape)
         n_views[idx] += 1
     voted = np.where(counts.max(axis=1) > 0, counts.argmax(axis=1), own).astype(np.uint8)
     return voted.reshape(h, w), n_views.reshape(h, w)
