@@ -1,13 +1,13 @@
 """Long routes: peak memory and time per keyframe along a generated route of L metres.
 
-    python tools/bench.py route --length-m 60 [--alleys N] [--width 240] [--height 150] [--cache DIR]
+    python tools/bench.py route --length-m 60 [--alleys N] [--width 240] [--height 150] [--cache DIR] [--keep RUN]
 
 Generates pear harvesting with a training traversal of L m at 1 m/s (10 L frames) over N alleys
 (default: one per ~55 m of route, at least 2: out along one alley and back along the next; more: a
 serpentine with turns at both row ends, sim/layout.py, so the rows stay ~50 m long however long the
 route) and 10 validation frames, once per (length, alleys, size) under --cache, then maps it with
 ground-truth poses (`arborsplat map SEQ --out RUN --poses ground-truth`, the full run with labels
-and fusion) in a child process while this one reads /proc every 0.5 s. The generator writes each
+and fusion; into a temporary folder, or RUN with --keep) in a child process while this one reads /proc every 0.5 s. The generator writes each
 frame as it renders it, so a long sequence never sits in memory. Reports, as JSON:
 - peak resident memory of the mapping process (its VmHWM) and of its whole process tree (the sum
   over the run, its label and fusion workers, sampled);
@@ -45,6 +45,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--height", type=int, default=150)
     p.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "arborsplat_route",
                    help="generated sequences are kept here and reused")
+    p.add_argument("--keep", type=Path, default=None, metavar="RUN",
+                   help="map into this run folder and keep it (default: a temporary folder, deleted)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="configuration override passed to the run (repeatable)")
 
@@ -132,15 +134,17 @@ def run(args) -> dict:
     alleys = args.alleys if args.alleys is not None else alleys_for(args.length_m)   # generate checks it
     seq = _sequence(args, alleys)
     with tempfile.TemporaryDirectory(prefix="bench_route_") as tmp:
-        run_dir = Path(tmp) / "run"
+        run_dir = args.keep if args.keep is not None else Path(tmp) / "run"
         proc = _map(seq, run_dir, args.set)
         metrics = json.loads((run_dir / "metrics.json").read_text())
         info = json.loads((run_dir / "run.json").read_text())
-        seconds = [e["main_s"] for e in info["train_views"]["extra"][1:]]
-        dormant = _dormant(info["dormant"])
+    seconds = [e["main_s"] for e in info["train_views"]["extra"][1:]]
+    dormant = _dormant(info["dormant"])
     return {
-        "benchmark": "route", "length_m": args.length_m, "alleys": alleys, "sequence": str(seq), "size": [args.width, args.height],
+        "benchmark": "route", "length_m": args.length_m, "alleys": alleys, "sequence": str(seq),
+        "run": None if args.keep is None else str(args.keep), "size": [args.width, args.height],
         "overrides": args.set, "keyframes": metrics["n_keyframes_train"], "n_gaussians": metrics["n_gaussians"],
-        "max_active": metrics["max_active_gaussians"], **proc, **_tenths(seconds), "dormant": dormant,
+        "max_active": metrics["max_active_gaussians"], **proc,
+        "mapping_wall_s": metrics["wall_s"],          # the run before its evaluation (wall_s: both) **_tenths(seconds), "dormant": dormant,
         "psnr_train_db": metrics["psnr_train_db"], "miou_tv": metrics["miou_tv"],
     }
