@@ -79,11 +79,50 @@ def test_row_rules_drop_stray_split_and_far_detections():
     feet = np.array(rows + [stray, split, midway, far])
     strength = np.array([9.0] * len(rows) + [9.0, 4.0, 5.0, 9.0])
     viewpoints = np.column_stack([np.arange(6.0), np.full(6, 1.75)])
-    keep = _row_rules(feet, strength, viewpoints, InventoryConfig())
+    keep = _row_rules(feet, strength, np.zeros(len(feet), bool), viewpoints, InventoryConfig())
     assert keep[: len(rows)].all() and not keep[len(rows):].any()
     # without the spacing rule the split and midway detections would stay: it is the rule that drops them
-    loose = _row_rules(feet, strength, viewpoints, InventoryConfig(trunk_merge_fraction=0.0))
+    loose = _row_rules(feet, strength, np.zeros(len(feet), bool), viewpoints, InventoryConfig(trunk_merge_fraction=0.0))
     assert loose[len(rows) + 1] and loose[len(rows) + 2]
+
+
+def test_weak_trunks_fill_the_gaps_of_the_rows_the_strong_ones_draw():
+    """Two rows of trees 1 m apart with a gap (x = 3) and a third 'row' made of weak candidates
+    only: the weak one in the gap and the one extending a row stay; weak ones off the lines, half
+    a spacing from a tree, or lined up on their own (they draw no row) go."""
+    rows = [(x, y) for y in (0.0, 3.5) for x in (0.0, 1.0, 2.0, 4.0, 5.0)]
+    in_gap, row_end, off_line, half, own_row = (3.0, 0.05), (6.0, 3.5), (3.0, 1.0), (4.5, 0.0), [(x, 7.0) for x in range(4)]
+    feet = np.array(rows + [in_gap, row_end, off_line, half, *own_row])
+    weak = np.arange(len(feet)) >= len(rows)
+    strength = np.where(weak, 9.5, 3.0)            # even stronger columns: weak ones never win a merge
+    viewpoints = np.column_stack([np.arange(7.0), np.full(7, 1.75)])
+    keep = _row_rules(feet, strength, weak, viewpoints, InventoryConfig())
+    assert keep[: len(rows)].all() and keep[len(rows)] and keep[len(rows) + 1]
+    assert not keep[len(rows) + 2:].any()
+    # as strong trunks the row of four would be a row, and the one at half a spacing would win
+    strong = _row_rules(feet, strength, np.zeros(len(feet), bool), viewpoints, InventoryConfig())
+    assert strong[-4:].all() and strong[len(rows) + 3]
+
+
+def test_a_trunk_one_keyframe_saw_is_a_tree_in_a_gap_of_its_row():
+    """A row of trunk voxel columns 1 m apart whose middle one only one keyframe saw: found as the
+    row's gap with gap filling on (the default), not with it off; alone it is no tree."""
+    cloud = _ground()
+    columns = [np.column_stack([np.full(9, x + 0.05), np.full(9, 0.05), np.arange(9) * VOXEL + 0.05])
+               for x in (-1.0, 0.0, 1.0, 2.0, 3.0)]
+    seen_by = [3, 3, 1, 3, 3]
+    with_row = LabelledPoints(np.concatenate([cloud.xyz, *columns]),
+                              np.concatenate([cloud.labels, np.full(45, TRUNK, np.uint8)]), VOXEL,
+                              np.concatenate([cloud.observations, np.repeat(seen_by, 9)]))
+    viewpoints = np.column_stack([np.arange(-1.0, 4.0), np.full(5, 1.75)])
+    found = build_inventory(with_row, viewpoints=viewpoints)["trees"]["trunk_x"]
+    assert len(found) == 5 and np.abs(np.sort(found) - np.arange(-1.0, 4.0) - 0.05).max() < 0.1
+    off = InventoryConfig(row_fill_min_observations=InventoryConfig().trunk_min_observations)
+    assert len(build_inventory(with_row, off, viewpoints=viewpoints)["trees"]["trunk_x"]) == 4
+    alone = LabelledPoints(np.concatenate([cloud.xyz, columns[2]]),
+                           np.concatenate([cloud.labels, np.full(9, TRUNK, np.uint8)]), VOXEL,
+                           np.concatenate([cloud.observations, np.full(9, 1)]))
+    assert len(build_inventory(alone, viewpoints=viewpoints)["trees"]["trunk_x"]) == 0
 
 
 def test_row_direction_ignores_split_detections():

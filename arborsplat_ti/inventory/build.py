@@ -21,6 +21,11 @@
    row's robust line; of two closer than `trunk_merge_fraction` of the rows' median spacing (a
    trunk split by occlusion, a streak between two trees) the weaker goes. Posts are kept on the
    rows' lines and away from the trees (`_posts_of_rows`).
+   Gaps: a trunk whose voxels only `row_fill_min_observations` keyframes saw (a tree of the next
+   row glimpsed between two crowns, the first tree of a row passed at the start) is too weak to
+   say where a row is, but where it stands on a row line the strong trunks drew, at least the
+   merge distance from every tree of that row (a gap, or the row's end), it is a tree: rows are
+   planted, a tree there is expected. Such trunks neither draw rows nor make posts.
 5. Crowns: every canopy and fruit voxel goes to the nearest trunk within `crown_reach_m`: tree
    height = its highest such voxel within `crown_top_radius_m` of the axis; trunk height = its
    lowest canopy voxel within `first_branch_radius_m` of the axis (the first branch); canopy
@@ -32,7 +37,7 @@
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -163,6 +168,20 @@ def _trunk_candidates(cloud: LabelledPoints, fine: LabelledPoints | None, ground
     return out
 
 
+def _gap_candidates(strong: list[TrunkCandidate], cloud: LabelledPoints, fine: LabelledPoints | None,
+                   ground: GroundModel, cfg: InventoryConfig) -> list[TrunkCandidate]:
+    """The trunks found when voxels seen by only `row_fill_min_observations` keyframes count,
+    farther than `trunk_nms_radius_m` from every `strong` one: candidates for the rows' gaps."""
+    if cfg.row_fill_min_observations >= cfg.trunk_min_observations:
+        return []
+    weaker = replace(cfg, trunk_min_observations=cfg.row_fill_min_observations)
+    found = _trunk_candidates(cloud, fine, ground, weaker)
+    if not strong or not found:
+        return found
+    axes = cKDTree(np.array([np.median(t.points[:, :2], axis=0) for t in strong]))
+    return [t for t in found if axes.query(np.median(t.points[:, :2], axis=0))[0] > cfg.trunk_nms_radius_m]
+
+
 def _column_votes(points: list[LabelledPoints], xy: np.ndarray, ground_z: float, cfg: InventoryConfig
                   ) -> tuple[int, int]:
     """(canopy, trellis) points within `column_radius_m` of the axis at `xy` (2,), between the
@@ -209,26 +228,36 @@ def _separate(trunks: list[TrunkCandidate], posts: Table, points: list[LabelledP
     return trees, make_table("posts", **kept)
 
 
-def _row_rules(feet_xy: np.ndarray, strength: np.ndarray, viewpoints: np.ndarray, cfg: InventoryConfig
-               ) -> np.ndarray:
+def _row_rules(feet_xy: np.ndarray, strength: np.ndarray, weak: np.ndarray, viewpoints: np.ndarray,
+               cfg: InventoryConfig) -> np.ndarray:
     """(T,) which of the (T, 2) trunk feet are trees by the row structure (orchard trees are
-    planted on straight rows at a regular spacing), given each one's column `strength` (T,):
+    planted on straight rows at a regular spacing), given each one's column `strength` (T,) and
+    whether it is a `weak` (T,) gap candidate:
     1. seen from a keyframe within `view_range_m` (when viewpoints are given);
-    2. within `row_max_offset_m` of the line of its row (`rows_of`) (`row_lines`, a robust fit: one stray detection does not move it);
+    2. within `row_max_offset_m` of the line of its row (`rows_of`) (`row_lines`, a robust fit: one
+       stray detection does not move it); the rows are those of the strong trunks, a weak one
+       belongs to the row whose line is nearest;
     3. of two in a row closer than `trunk_merge_fraction` of the median spacing of neighbours
-       along the rows (one trunk split in two by occlusion or noise), the stronger."""
+       along the rows (one trunk split in two by occlusion or noise), the stronger; a weak one
+       is weaker than every strong one."""
     keep = np.ones(len(feet_xy), bool)
     if len(viewpoints) and len(feet_xy):
         keep &= cKDTree(viewpoints).query(feet_xy)[0] <= cfg.view_range_m
-    direction = row_direction(feet_xy[keep])
+    strong = keep & ~weak
+    direction = row_direction(feet_xy[strong])
     rows = np.full(len(feet_xy), -1, np.int64)
-    rows[keep] = rows_of(feet_xy[keep], direction, cfg.row_gap_m)
-    lines = row_lines(feet_xy[keep], rows[keep], direction)
-    order = list(lines)
-    offsets = row_offsets(feet_xy, lines, direction)
-    own = np.array([offsets[t, order.index(r)] if r in lines else np.inf for t, r in enumerate(rows)])
+    rows[strong] = rows_of(feet_xy[strong], direction, cfg.row_gap_m)
+    lines = row_lines(feet_xy[strong], rows[strong], direction)
+    if not lines:
+        return np.zeros(len(feet_xy), bool)
+    offsets = row_offsets(feet_xy, lines, direction)     # (T, R); rows_of numbers the rows 0..R-1
+    joins = keep & weak
+    rows[joins] = offsets[joins].argmin(axis=1)
+    own = np.full(len(feet_xy), np.inf)
+    own[rows >= 0] = offsets[rows >= 0, rows[rows >= 0]]
     keep &= own <= cfg.row_max_offset_m
-    return keep & _merge_close(feet_xy, strength, rows, keep, direction, cfg.trunk_merge_fraction)
+    ranked = strength - np.where(weak, strength.max(initial=0.0) + 1.0, 0.0)
+    return keep & _merge_close(feet_xy, ranked, rows, keep, direction, cfg.trunk_merge_fraction)
 
 
 def _merge_close(feet_xy: np.ndarray, strength: np.ndarray, rows: np.ndarray, keep: np.ndarray,
@@ -359,12 +388,16 @@ def build_inventory(cloud: LabelledPoints, cfg: InventoryConfig = InventoryConfi
     viewpoints = np.zeros((0, 2)) if viewpoints is None else np.asarray(viewpoints, np.float64).reshape(-1, 2)
     ground = GroundModel(cloud.of(GROUND), cfg.ground_neighbours, cfg.ground_radius_m)
     posts = detect_posts(cloud, fine, ground, cfg)
-    trunks, posts = _separate(_trunk_candidates(cloud, fine, ground, cfg), posts,
-                              [cloud] + ([fine] if fine is not None else []), ground, cfg)
+    sources = [cloud] + ([fine] if fine is not None else [])
+    strong = _trunk_candidates(cloud, fine, ground, cfg)
+    trunks, posts = _separate(strong, posts, sources, ground, cfg)
+    gap_trunks, _ = _separate(_gap_candidates(strong, cloud, fine, ground, cfg), posts, sources, ground, cfg)
+    weak = np.arange(len(trunks) + len(gap_trunks)) >= len(trunks)
+    trunks = trunks + gap_trunks
     feet_xy = np.array([trunk_centre(t.points, viewpoints, cfg) for t in trunks]).reshape(-1, 2)
     sizes = np.array([len(t.points) for t in trunks], np.float64)
     strength = np.array([t.levels for t in trunks], np.float64) + sizes / (sizes.max(initial=0.0) + 1.0)
-    trees_here = _row_rules(feet_xy, strength, viewpoints, cfg)
+    trees_here = _row_rules(feet_xy, strength, weak, viewpoints, cfg)
     trunks, feet_xy = [t for t, k in zip(trunks, trees_here) if k], feet_xy[trees_here]
     posts = _posts_of_rows(posts, feet_xy, cfg)
     posts_xy = np.column_stack([posts["x"], posts["y"]])

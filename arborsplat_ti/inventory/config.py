@@ -54,6 +54,9 @@ class InventoryConfig:
     # of two trunks of a row closer than this x the median spacing, the weaker goes (a split trunk, a
     # streak between two trees: planted rows keep their spacing within about +-20 %)
     trunk_merge_fraction: float = 0.6
+    # gaps of a row (build, "Gaps"): a trunk whose voxels this many keyframes saw is a tree where the
+    # rows expect one (on a row line, a merge distance from the row's trees); = trunk_min_observations: off
+    row_fill_min_observations: int = 1
 
     def to_dict(self) -> dict:
         return asdict(self)
