@@ -31,7 +31,7 @@ from ..keyframes import KeyframeSelector
 from ..odometry import LidarOdometry, OdometryConfig
 from ..sim.generate import GENERATOR_VERSION, SimWorld
 from ..sim.options import SimOptions
-from ..sim.spaces import SPACES, SpaceWorld
+from ..sim.spaces import SPACES, SPACES_VERSION, SpaceWorld
 
 
 @dataclass(frozen=True)
@@ -65,9 +65,10 @@ VARIANTS = [
     Variant("slow_0.5mps", "held-out", "pear_dormancy", 120, 60, SimOptions(speed_mps=0.5)),
     Variant("street", "held-out", "street", 150),
     # Held out from the halves' deskewing, which was chosen looking at the street above: another
-    # street (buildings, cars, wobble phases) and 62 m, through its left turn (seeds 1, 3, 4 and 5
-    # park a car of the crossing street on the route).
+    # street (buildings, cars, wobble phases) and 62 m, through its left turn.
     Variant("street_seed2_turn", "held-out", "street", 250, seed=2),
+    # Looked at by nothing before it was measured: a third street, through the same turn.
+    Variant("street_seed4_turn", "held-out", "street", 250, seed=4),
 ]
 BY_NAME = {v.name: v for v in VARIANTS}
 
@@ -85,6 +86,8 @@ def _key(v: Variant) -> str:
     spec.pop("role")
     if spec["seed"] == 0:
         spec.pop("seed")   # the keys of the variants made before seeds were a field
+    if v.scene in SPACES:
+        spec["spaces"] = SPACES_VERSION
     return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:16]
 
 

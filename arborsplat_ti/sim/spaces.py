@@ -10,7 +10,8 @@ reads from `generate.SimWorld`: `traversals` (routes and stamps), `calib.T_robot
   ranges 0.3-6 m. The robot drives a rounded rectangle at 0.5 m/s.
 - street: a 16 m wide street between blocks of buildings (6-20 m high) with parked cars and
   poles, a crossing street at x = 46 m; ranges to 60 m and beyond. Straight 40 m, a left turn of
-  radius 8 m into the crossing street, at 2.5 m/s.
+  radius 8 m into the crossing street, at 2.5 m/s. No car is parked within `ROUTE_CLEARANCE_M`
+  of the route (a kerb in the intersection is on the turn's arc).
 """
 from __future__ import annotations
 
@@ -90,6 +91,19 @@ def room_route() -> Route:
                   Segment(x0, y0, 2 * math.pi, a, 0.0)])
 
 
+SPACES_VERSION = 2           # 2: no car on the street route (the bench's cached scans are keyed by it)
+ROUTE_CLEARANCE_M = 1.5      # the robot's half width, its lateral wobble and a margin
+
+
+def _clear_of(route: Route, boxes: np.ndarray, clearance_m: float) -> np.ndarray:
+    """(K,) whether each (K, 6) box's footprint is farther than `clearance_m` from the route's
+    centre line (sampled every 0.1 m)."""
+    x, y, _ = route.sample(np.arange(0.0, route.starts[-1], 0.1))
+    gap_x = np.maximum(np.maximum(boxes[:, None, 0] - x[None], x[None] - boxes[:, None, 3]), 0.0)
+    gap_y = np.maximum(np.maximum(boxes[:, None, 1] - y[None], y[None] - boxes[:, None, 4]), 0.0)
+    return np.hypot(gap_x, gap_y).min(axis=1) > clearance_m
+
+
 def street_mesh(rng: np.random.Generator) -> M.Mesh:
     """Blocks of 30 m between streets 16 m wide, along x (y = 0) and y (x = 46 m)."""
     b = M.MeshBuilder()
@@ -112,7 +126,8 @@ def street_mesh(rng: np.random.Generator) -> M.Mesh:
         x, y = (along, side) if rng.random() < 0.5 else (46.0 + side, along)
         sx, sy = (4.2, 1.8) if abs(y) == 5.5 else (1.8, 4.2)
         cars.append((x - sx / 2, y - sy / 2, 0.0, x + sx / 2, y + sy / 2, 1.5))
-    _boxes(b, np.concatenate([ground, np.array(houses), np.array(cars)]))
+    cars = np.array(cars)
+    _boxes(b, np.concatenate([ground, np.array(houses), cars[_clear_of(street_route(), cars, ROUTE_CLEARANCE_M)]]))
     s = np.arange(-40.0, 140.0, 12.0)
     poles = np.concatenate([np.c_[s, np.full_like(s, 7.2)], np.c_[s, np.full_like(s, -7.2)],
                             np.c_[np.full_like(s, 38.8), s], np.c_[np.full_like(s, 53.2), s]])
