@@ -174,6 +174,24 @@ def test_matching_is_one_to_one():
     assert len(i) == 1 and j.tolist() == [0]
 
 
+def test_matching_in_groups_is_the_whole_assignment():
+    """Solved per connected group of near pairs, the matching has the one P x T problem's number of
+    pairs and summed distance (the dense assignment as reference), on clustered fruit-like points."""
+    from scipy.optimize import linear_sum_assignment
+
+    rng = np.random.default_rng(4)
+    centres = rng.uniform(0, 20, (40, 3))
+    pred = (centres[rng.integers(0, 40, 300)] + rng.normal(0, 0.06, (300, 3)))
+    true = (centres[rng.integers(0, 40, 250)] + rng.normal(0, 0.06, (250, 3)))
+    i, j = match(pred, true, 0.1)
+    d = np.linalg.norm(pred[:, None] - true[None], axis=2)
+    a, b = linear_sum_assignment(np.where(d > 0.1, 1e6, d))
+    near = d[a, b] <= 0.1
+    assert len(np.unique(i)) == len(i) and len(np.unique(j)) == len(j)
+    assert len(i) == near.sum() and (d[i, j] <= 0.1).all()
+    assert d[i, j].sum() == pytest.approx(d[a, b][near].sum(), rel=1e-9)
+
+
 def test_visibility_needs_the_view_and_no_occluder():
     K = np.array([[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]])
     T_world_cam = np.eye(4)                      # camera at the origin looking along +z

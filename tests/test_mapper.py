@@ -112,6 +112,7 @@ def test_a_spilled_block_a_keyframe_meets_is_read_once_and_stays_in_ram(tmp_path
     from arborsplat_ti.mapping.dormant import DormantSet
 
     rows = _grid_store(n=500).all_rows()
+    rows.fields["means"] = rows.fields["means"].abs()                # all in one 4 m cell: one block
     dormant = DormantSet(0.1, tmp_path / "dormant", ram_budget_bytes=0)
     dormant.add(rows, torch.arange(len(rows)))
     (block,) = dormant.blocks
@@ -120,9 +121,9 @@ def test_a_spilled_block_a_keyframe_meets_is_read_once_and_stays_in_ram(tmp_path
     reads = []
     real_load = torch.load
     monkeypatch.setattr(torch, "load", lambda *a, **k: reads.append(1) or real_load(*a, **k))
-    box = [("view", np.full(3, -100), np.full(3, 100))]
+    everywhere = [("view", lambda lo, hi: True)]
     for _ in range(3):                                               # three keyframes meet it, none take rows
-        back, tested = dormant.take_returning(box, lambda r, k, met: torch.zeros(len(r), dtype=torch.bool))
+        back, tested = dormant.take_returning(everywhere, lambda r, k, met: torch.zeros(len(r), dtype=torch.bool))
         assert back == [] and tested == 1
     assert len(reads) == 1 and dormant.blocks[0].rows is not None
     assert torch.equal(dormant.blocks[0].rows.ids, rows.ids)
@@ -163,12 +164,25 @@ def test_visible_space_activates_what_the_keyframe_sees():
     store.activate(points[[2]], space)                                 # the hidden one by its voxel
     assert sorted(store.active_ids.tolist()) == [0, 1, 2, 3]
     assert store.n_active + store.n_dormant == n
-    # only dormant blocks that meet the view frustum's box are tested for visibility
-    lo, hi = space.world_box()
-    assert np.all(lo <= points[[0, 1, 3]].numpy().min(0)) and np.all(points[[0, 1, 3]].numpy().max(0) <= hi)
+    # the box test is conservative: a box holding a seen point passes; hidden, far, outside, behind fail
+    box_seen = space.box_test()
+    for p, alone_seen in zip(points.numpy(), [True, True, False, True, False, None, False, False]):
+        if alone_seen is not None:
+            assert box_seen(p - 0.01, p + 0.01) == alone_seen
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        lo = rng.uniform([-3, -2, -2], [3, 2, 22])
+        hi = lo + rng.uniform(0.01, 3.0, 3)
+        inside = torch.from_numpy(rng.uniform(lo, hi, (200, 3))).float()
+        assert box_seen(lo, hi) or not space.contains(inside).any()
+    # blocks are 4 m ground cells of a deactivation; the one of the point outside the image (x =
+    # -9 m, alone in its cell) is not tested, every block holding a seen point is
     store.activate(torch.zeros((0, 3)))                                # all dormant again
-    n_blocks = len(store.dormant.blocks)
-    assert n_blocks >= 2 and store.activate(torch.zeros((0, 3)), space).blocks_tested == n_blocks
+    blocks = store.dormant.blocks
+    holds_seen = [bool(space.contains(b.rows.fields["means"]).any()) for b in blocks]
+    outside = [b.rows.ids.tolist() == [6] for b in blocks]
+    tested = store.activate(torch.zeros((0, 3)), space).blocks_tested
+    assert any(outside) and sum(holds_seen) <= tested <= len(blocks) - 1
     shifted = VisibleSpace(torch.tensor([[1.0, 0, 0, -100], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]), K,
                            surface, near_m=0.01, far_m=20.0)          # a camera 100 m away
     assert store.activate(torch.zeros((0, 3)), shifted).blocks_tested == 0

@@ -145,6 +145,7 @@ def run(args) -> dict:
         "run": None if args.keep is None else str(args.keep), "size": [args.width, args.height],
         "overrides": args.set, "keyframes": metrics["n_keyframes_train"], "n_gaussians": metrics["n_gaussians"],
         "max_active": metrics["max_active_gaussians"], **proc,
-        "mapping_wall_s": metrics["wall_s"],          # the run before its evaluation (wall_s: both) **_tenths(seconds), "dormant": dormant,
+        "mapping_wall_s": metrics["wall_s"],          # the run before its evaluation (wall_s: both)
+        **_tenths(seconds), "dormant": dormant,
         "psnr_train_db": metrics["psnr_train_db"], "miou_tv": metrics["miou_tv"],
     }

@@ -22,6 +22,9 @@ from typing import Iterable
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 from ..data.inventory_files import Table, table_length
 
@@ -40,14 +43,31 @@ METRIC_KEYS = ("tree_precision", "tree_recall", "trunk_rmse_m", "tree_height_mae
 
 def match(pred: np.ndarray, true: np.ndarray, radius_m: float) -> tuple[np.ndarray, np.ndarray]:
     """One-to-one pairs (indices into pred, into true) of (P, d) and (T, d) positions, minimising
-    the summed distance over pairs no farther apart than `radius_m`."""
+    the summed distance over pairs no farther apart than `radius_m`.
+
+    Only pairs within the radius can match, so the assignment splits into the connected groups
+    of such pairs, each solved on its own (the same optimum as one P x T problem, whose matrix a
+    long route's fruit, tens of thousands each way, would not fit in memory)."""
     if len(pred) == 0 or len(true) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    d = np.linalg.norm(pred[:, None, :] - true[None, :, :], axis=2)
-    far = d > radius_m
-    i, j = linear_sum_assignment(np.where(far, 1e6, d))
-    keep = ~far[i, j]
-    return i[keep], j[keep]
+    near = cKDTree(pred).sparse_distance_matrix(cKDTree(true), radius_m, output_type="ndarray")
+    if len(near) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    n = len(pred) + len(true)
+    links = coo_matrix((np.ones(len(near)), (near["i"], len(pred) + near["j"])), shape=(n, n))
+    group = connected_components(links, directed=False)[1][near["i"]]
+    order = np.argsort(group, kind="stable")
+    out_i, out_j = [], []
+    for pairs in np.split(near[order], np.flatnonzero(np.diff(group[order])) + 1):
+        rows, r = np.unique(pairs["i"], return_inverse=True)
+        cols, c = np.unique(pairs["j"], return_inverse=True)
+        cost = np.full((len(rows), len(cols)), np.inf)
+        cost[r, c] = pairs["v"]
+        a, b = linear_sum_assignment(np.where(np.isfinite(cost), cost, 1e6))
+        keep = np.isfinite(cost[a, b])
+        out_i.append(rows[a[keep]])
+        out_j.append(cols[b[keep]])
+    return np.concatenate(out_i).astype(np.int64), np.concatenate(out_j).astype(np.int64)
 
 
 def visible_views(points: np.ndarray, front_m: np.ndarray, views: Iterable) -> np.ndarray:

@@ -1,11 +1,16 @@
 """The dormant set: Gaussians out of the optimizer, in blocks kept in host RAM up to a budget and
 spilled to files beyond it, so a long route's map does not grow the process.
 
-A block is the Gaussians one deactivation moved out together (rows, Adam moments, ids) with the
-0.1 m voxel keys of their means, the voxel-index box of the means and the largest scale [m]. The
-box and the scale stay in RAM for every block (about 100 B a block); the rows of a spilled block
-live in SPILL_DIR/<token>-<n>.pt (torch.save, tensors only) and are read back only when a keyframe
-or a rendered view meets its box. Past `ram_budget_bytes` of in-RAM rows, the blocks a keyframe
+A block is the Gaussians one deactivation moved out together (rows, Adam moments, ids) whose
+means lie in one `BLOCK_M` x `BLOCK_M` ground-plane cell of the voxel grid, with the 0.1 m voxel
+keys of their means, the voxel-index box of the means and the largest scale [m]. The box and the
+scale stay in RAM for every block (about 100 B a block); the rows of a spilled block live in
+SPILL_DIR/<token>-<n>.pt (torch.save, tensors only) and are read back only when a keyframe or a
+rendered view meets its box. Blocks are cells, not whole deactivations, because a deactivation
+spans a keyframe's view (20 m), so a block of one met every later keyframe in the neighbouring
+alleys and was tested row by row at each (a 250 m serpentine's keyframes grew from 4.1 to 5.8 s);
+a keyframe's `Region`s (the cells its points touch, its frustum and depth) now pass only the
+blocks that can hold what it takes back. Past `ram_budget_bytes` of in-RAM rows, the blocks a keyframe
 met longest ago are spilled first, so the region around the robot stays in RAM: a spilled block a
 keyframe meets is read back into RAM once and stays there while it is among the recently met.
 
@@ -36,7 +41,11 @@ from kernels.voxel_hash import voxel_indices
 from ..data.formats import DatasetError, atomic_writer
 from .rows import Rows
 
-Box = tuple[str, np.ndarray, np.ndarray]     # (name, lo, hi) voxel-index box, both ends inclusive
+BLOCK_M = 4.0        # ground-plane cell of a block [m]: a few per keyframe view, ~1000 on a 500 m route
+
+# (name, may_hold): may_hold(lo, hi) says whether a block whose means' voxel-index box is [lo, hi]
+# (3,) (both ends inclusive) can hold rows the keyframe takes back; False must be certain
+Region = tuple[str, Callable[[np.ndarray, np.ndarray], bool]]
 
 
 @dataclass
@@ -86,21 +95,32 @@ class DormantSet:
                 "ram_budget_bytes": None if self.ram_budget_bytes == float("inf") else self.ram_budget_bytes}
 
     # ------------------------------------------------------------------------------------------
-    def add(self, rows: Rows, keys: torch.Tensor) -> None:
-        """A new block of host rows (with their voxel keys); spills old blocks past the budget."""
-        if len(rows):
-            self.blocks.append(self._block(rows, keys))
-            self._spill_past_budget()
+    @property
+    def cell_voxels(self) -> int:
+        """Voxels along a block's cell."""
+        return max(1, int(round(BLOCK_M / self.voxel_size_m)))
 
-    def take_returning(self, boxes: list[Box],
+    def add(self, rows: Rows, keys: torch.Tensor) -> None:
+        """New blocks of host rows (with their voxel keys), one per BLOCK_M cell their means fall
+        in (in cell order, each keeping the rows' order); spills old blocks past the budget."""
+        if not len(rows):
+            return
+        cells = torch.div(voxel_indices(rows.fields["means"], self.voxel_size_m)[:, :2], self.cell_voxels,
+                          rounding_mode="floor")
+        _, cell_of = torch.unique(cells, dim=0, return_inverse=True)
+        for index in torch.split(torch.argsort(cell_of, stable=True), torch.bincount(cell_of).tolist()):
+            self.blocks.append(self._block(rows.select(index), keys[index]))
+        self._spill_past_budget()
+
+    def take_returning(self, regions: list[Region],
                        returns: Callable[[Rows, torch.Tensor, set[str]], torch.Tensor]) -> tuple[list[Rows], int]:
-        """Remove the rows coming back to the optimizer: in each block whose box meets one of
-        `boxes`, `returns(rows, keys, names of the boxes met)` gives an (n,) bool mask of them.
+        """Remove the rows coming back to the optimizer: in each block that one of `regions` may
+        hold, `returns(rows, keys, names of those regions)` gives an (n,) bool mask of them.
         Returns (the returning rows in block order, the number of blocks tested)."""
         self.activations += 1
         returning, kept, tested = [], [], 0
         for b in self.blocks:
-            met = {name for name, lo, hi in boxes if (b.hi >= lo).all() and (b.lo <= hi).all()}
+            met = {name for name, may_hold in regions if may_hold(b.lo, b.hi)}
             if not met:
                 kept.append(b)
                 continue

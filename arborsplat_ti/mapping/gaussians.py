@@ -17,10 +17,11 @@ Adam step counter stays with the optimizer: torch's Adam keeps one counter per p
 not per row, so a Gaussian that comes back resumes its moments under the running counter (as
 rows added by 3DGS densification join with zero moments under it).
 
-The dormant set (dormant.DormantSet) is a list of blocks, one per deactivation, each with the
-voxel-index bounding box of its means. A keyframe tests only blocks whose box meets its own (its
-points' box, or its view frustum's box for the visible-space test); a block with returning rows is
-rewritten without them, others are not touched. So a swap costs memory and time in proportion to
+The dormant set (dormant.DormantSet) is a list of blocks, one per deactivation and 4 m ground
+cell, each with the voxel-index bounding box of its means. A keyframe tests only blocks that can
+hold what it takes back (a cell its points touch; for the visible-space test, a box in its frustum
+not hidden everywhere behind its observed surface); a block with returning rows is rewritten
+without them, others are not touched. So a swap costs memory and time in proportion to
 what moves and what is near (no whole-set copies). With a spill folder, blocks beyond a RAM
 budget live in files, so the host holds a bounded part of a long route's map.
 
@@ -229,21 +230,32 @@ class GaussianStore:
             keep |= visible.contains(rows.fields["means"])
         stats.kept = int(keep.sum())
         stats.deactivated = self.n_active - stats.kept
-        # voxel-index boxes a block must meet to hold returning rows: the points', the view's
-        boxes = []
+        # what a block must meet to hold returning rows: a cell the points touch (within their
+        # box), the view (frustum and depth: `VisibleSpace.box_test`)
+        regions = []
         if pts.shape[0]:
-            pvox = voxel_indices(pts, vs)
-            boxes.append(("points", pvox.min(0).values.cpu().numpy(), pvox.max(0).values.cpu().numpy()))
+            pvox = voxel_indices(pts, vs).cpu()
+            plo, phi = pvox.min(0).values.numpy(), pvox.max(0).values.numpy()
+            cell = self.dormant.cell_voxels
+            point_cells = set(map(tuple, torch.unique(torch.div(pvox[:, :2], cell, rounding_mode="floor"),
+                                                      dim=0).tolist()))
+
+            def near_points(lo: np.ndarray, hi: np.ndarray) -> bool:
+                return bool((hi >= plo).all() and (lo <= phi).all()) and any(
+                    (cx, cy) in point_cells for cx in range(lo[0] // cell, hi[0] // cell + 1)
+                    for cy in range(lo[1] // cell, hi[1] // cell + 1))
+            regions.append(("points", near_points))
         if visible is not None:
-            lo_m, hi_m = visible.world_box()
-            boxes.append(("view", np.floor(lo_m / vs).astype(np.int64), np.floor(hi_m / vs).astype(np.int64)))
+            seen = visible.box_test()
+            regions.append(("view", lambda lo, hi: seen(lo * vs, (hi + 1) * vs)))
+
         def returns(block_rows: Rows, block_keys: torch.Tensor, met: set[str]) -> torch.Tensor:
             back = table.contains(block_keys) if "points" in met else torch.zeros(len(block_keys), dtype=torch.bool)
             if "view" in met:
                 back |= visible.contains(block_rows.fields["means"]).cpu()
             return back
 
-        returning, stats.blocks_tested = self.dormant.take_returning(boxes, returns) if boxes else ([], 0)
+        returning, stats.blocks_tested = self.dormant.take_returning(regions, returns) if regions else ([], 0)
         stats.reactivated = sum(len(r) for r in returning)
         leaving = rows.select(~keep).to("cpu")
         leaving_keys = akeys[~keep].cpu()

@@ -19,6 +19,7 @@ keyframe coming back instead of the most similar one.
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -154,6 +155,6 @@ class VisibleUnion:
             seen |= s.contains(means)
         return seen
 
-    def world_box(self) -> tuple[np.ndarray, np.ndarray]:
-        boxes = [s.world_box() for s in self.spaces]
-        return np.min([b[0] for b in boxes], axis=0), np.max([b[1] for b in boxes], axis=0)
+    def box_test(self) -> Callable[[np.ndarray, np.ndarray], bool]:
+        tests = [s.box_test() for s in self.spaces]
+        return lambda lo_m, hi_m: any(seen(lo_m, hi_m) for seen in tests)

@@ -17,6 +17,7 @@ seeding.
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -59,17 +60,39 @@ class VisibleSpace:
         limit = surface + torch.clamp_min(self.margin_rel * surface, self.margin_m)
         return ok & (surface > 0) & (z <= limit)
 
-    def world_box(self) -> tuple[np.ndarray, np.ndarray]:
-        """(lo, hi) world-axis box [m] holding every point `contains` can accept: the box of the
-        view frustum's vertices (camera centre and the four far-plane corners)."""
-        h, w = self.surface_m.shape
-        K = self.K.double().cpu().numpy()
-        corners = np.array([[0, 0], [w, 0], [0, h], [w, h]], np.float64)
-        cam = np.column_stack([(corners[:, 0] - K[0, 2]) / K[0, 0], (corners[:, 1] - K[1, 2]) / K[1, 1],
-                               np.ones(4)]) * self.far_m
-        T_world_cam = invert(self.viewmat.double().cpu().numpy())
-        pts = np.vstack([np.zeros((1, 3)), cam]) @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
-        return pts.min(axis=0), pts.max(axis=0)
+    def box_test(self) -> Callable[[np.ndarray, np.ndarray], bool]:
+        """seen(lo_m, hi_m): False only when `contains` rejects every point of the world box
+        [lo_m, hi_m] (3,) [m]. A point it accepts lies on the inner side of six planes (near, far,
+        the image's four sides through the camera centre), so a box with all eight corners
+        outside one of them holds none; and a box wholly in front of the camera projects inside
+        its corners' image rectangle and is no nearer than its nearest corner (z is linear), so
+        one deeper than the surface plus the margin at every pixel of that rectangle is hidden.
+        A millimetre and a pixel of slack cover the float32 of `contains`."""
+        vm = self.viewmat.double().cpu().numpy()
+        (fx, _, cx), (_, fy, cy) = self.K.double().cpu().numpy()[:2]
+        surface = self.surface_m.double().cpu().numpy()
+        h, w = surface.shape
+        with np.errstate(invalid="ignore"):       # inf (sky) stays inf
+            limit = np.where(surface > 0, surface + np.maximum(self.margin_rel * surface, self.margin_m), -np.inf)
+        unit = np.array(np.meshgrid([0.0, 1.0], [0.0, 1.0], [0.0, 1.0])).reshape(3, -1).T     # (8, 3)
+        slack_m, slack_px = 1e-3, 1.0
+        # a x + b y + c z + d >= 0 inside, in camera coordinates: near, far, u >= 0, u < w, v >= 0, v < h
+        planes = np.array([[0, 0, 1, -(self.near_m - slack_m)], [0, 0, -1, self.far_m + slack_m],
+                           [fx, 0, cx + slack_px, 0], [-fx, 0, w + slack_px - cx, 0],
+                           [0, fy, cy + slack_px, 0], [0, -fy, h + slack_px - cy, 0]])
+
+        def seen(lo_m: np.ndarray, hi_m: np.ndarray) -> bool:
+            pc = (lo_m + unit * (hi_m - lo_m)) @ vm[:3, :3].T + vm[:3, 3]          # (8, 3) corners
+            if ((pc @ planes[:, :3].T + planes[:, 3]).max(axis=0) < 0).any():
+                return False                      # all corners outside one plane
+            z = pc[:, 2]
+            if z.min() <= self.near_m + slack_m:
+                return True                       # across the near plane: its image is unbounded
+            u, v = pc[:, 0] / z * fx + cx, pc[:, 1] / z * fy + cy
+            u0, u1 = max(int(np.floor(u.min())) - 1, 0), min(int(np.floor(u.max())) + 1, w - 1)
+            v0, v1 = max(int(np.floor(v.min())) - 1, 0), min(int(np.floor(v.max())) + 1, h - 1)
+            return u0 <= u1 and v0 <= v1 and z.min() - slack_m <= limit[v0:v1 + 1, u0:u1 + 1].max()
+        return seen
 
 
 @dataclass
