@@ -121,7 +121,7 @@ def test_a_spilled_block_a_keyframe_meets_is_read_once_and_stays_in_ram(tmp_path
     reads = []
     real_load = torch.load
     monkeypatch.setattr(torch, "load", lambda *a, **k: reads.append(1) or real_load(*a, **k))
-    everywhere = [("view", lambda lo, hi: True)]
+    everywhere = [("view", lambda lo, hi: np.ones(len(lo), bool))]
     for _ in range(3):                                               # three keyframes meet it, none take rows
         back, tested = dormant.take_returning(everywhere, lambda r, k, met: torch.zeros(len(r), dtype=torch.bool))
         assert back == [] and tested == 1
@@ -168,13 +168,15 @@ def test_visible_space_activates_what_the_keyframe_sees():
     box_seen = space.box_test()
     for p, alone_seen in zip(points.numpy(), [True, True, False, True, False, None, False, False]):
         if alone_seen is not None:
-            assert box_seen(p - 0.01, p + 0.01) == alone_seen
+            assert box_seen(p[None] - 0.01, p[None] + 0.01).tolist() == [alone_seen]
     rng = np.random.default_rng(0)
-    for _ in range(300):
-        lo = rng.uniform([-3, -2, -2], [3, 2, 22])
-        hi = lo + rng.uniform(0.01, 3.0, 3)
-        inside = torch.from_numpy(rng.uniform(lo, hi, (200, 3))).float()
-        assert box_seen(lo, hi) or not space.contains(inside).any()
+    lo = rng.uniform([-3, -2, -2], [3, 2, 22], (300, 3))
+    hi = lo + rng.uniform(0.01, 3.0, (300, 3))
+    passed = box_seen(lo, hi)
+    for k in range(300):
+        inside = torch.from_numpy(rng.uniform(lo[k], hi[k], (200, 3))).float()
+        assert passed[k] or not space.contains(inside).any()
+    assert 0 < passed.sum() < 300
     # blocks are 4 m ground cells of a deactivation; the one of the point outside the image (x =
     # -9 m, alone in its cell) is not tested, every block holding a seen point is
     store.activate(torch.zeros((0, 3)))                                # all dormant again

@@ -43,9 +43,10 @@ from .rows import Rows
 
 BLOCK_M = 4.0        # ground-plane cell of a block [m]: a few per keyframe view, ~1000 on a 500 m route
 
-# (name, may_hold): may_hold(lo, hi) says whether a block whose means' voxel-index box is [lo, hi]
-# (3,) (both ends inclusive) can hold rows the keyframe takes back; False must be certain
-Region = tuple[str, Callable[[np.ndarray, np.ndarray], bool]]
+# (name, may_hold): may_hold(lo, hi) says for blocks whose means' voxel-index boxes are [lo, hi]
+# (B, 3) each (both ends inclusive) whether each can hold rows the keyframe takes back, (B,) bool;
+# False must be certain. One call for all blocks: a long route has ten thousand
+Region = tuple[str, Callable[[np.ndarray, np.ndarray], np.ndarray]]
 
 
 @dataclass
@@ -119,8 +120,11 @@ class DormantSet:
         Returns (the returning rows in block order, the number of blocks tested)."""
         self.activations += 1
         returning, kept, tested = [], [], 0
-        for b in self.blocks:
-            met = {name for name, may_hold in regions if may_hold(b.lo, b.hi)}
+        lo = np.array([b.lo for b in self.blocks]).reshape(-1, 3)
+        hi = np.array([b.hi for b in self.blocks]).reshape(-1, 3)
+        held = [(name, may_hold(lo, hi)) for name, may_hold in regions]
+        for k, b in enumerate(self.blocks):
+            met = {name for name, mask in held if mask[k]}
             if not met:
                 kept.append(b)
                 continue

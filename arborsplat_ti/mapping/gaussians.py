@@ -53,6 +53,12 @@ if TYPE_CHECKING:
 FIELDS = ("means", "log_scales", "quats", "opacity_logits", "sh_dc", "sh_rest", "sem_logits")
 
 
+def _rows_in(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N,) whether each row of the (N, 2) int array `a` is a row of the (M, 2) int array `b`."""
+    key = lambda x: x[:, 0].astype(np.int64) * (1 << 32) + x[:, 1].astype(np.int64)  # noqa: E731
+    return np.isin(key(a), key(b))
+
+
 def row_shapes(sh_degree: int, num_classes: int = NUM_CLASSES) -> dict[str, tuple[int, ...]]:
     """Per-Gaussian shape of each field."""
     return {"means": (3,), "log_scales": (3,), "quats": (4,), "opacity_logits": (), "sh_dc": (3,),
@@ -237,13 +243,19 @@ class GaussianStore:
             pvox = voxel_indices(pts, vs).cpu()
             plo, phi = pvox.min(0).values.numpy(), pvox.max(0).values.numpy()
             cell = self.dormant.cell_voxels
-            point_cells = set(map(tuple, torch.unique(torch.div(pvox[:, :2], cell, rounding_mode="floor"),
-                                                      dim=0).tolist()))
+            point_cells = np.unique(np.floor_divide(pvox[:, :2].numpy(), cell), axis=0)     # (P, 2)
 
-            def near_points(lo: np.ndarray, hi: np.ndarray) -> bool:
-                return bool((hi >= plo).all() and (lo <= phi).all()) and any(
-                    (cx, cy) in point_cells for cx in range(lo[0] // cell, hi[0] // cell + 1)
-                    for cy in range(lo[1] // cell, hi[1] // cell + 1))
+            def near_points(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+                """Blocks in the points' box and in a cell they touch (a block spanning several
+                cells, from before blocks were cells, is asked about each)."""
+                near = (hi >= plo).all(axis=1) & (lo <= phi).all(axis=1)
+                c_lo, c_hi = np.floor_divide(lo[:, :2], cell), np.floor_divide(hi[:, :2], cell)
+                one = near & (c_lo == c_hi).all(axis=1)
+                near[one] = _rows_in(c_lo[one], point_cells)
+                for k in np.flatnonzero(near & ~one):
+                    inside = (point_cells >= c_lo[k]).all(axis=1) & (point_cells <= c_hi[k]).all(axis=1)
+                    near[k] = bool(inside.any())
+                return near
             regions.append(("points", near_points))
         if visible is not None:
             seen = visible.box_test()

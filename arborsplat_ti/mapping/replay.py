@@ -155,6 +155,6 @@ class VisibleUnion:
             seen |= s.contains(means)
         return seen
 
-    def box_test(self) -> Callable[[np.ndarray, np.ndarray], bool]:
+    def box_test(self) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
         tests = [s.box_test() for s in self.spaces]
-        return lambda lo_m, hi_m: any(seen(lo_m, hi_m) for seen in tests)
+        return lambda lo_m, hi_m: np.any([seen(lo_m, hi_m) for seen in tests], axis=0)

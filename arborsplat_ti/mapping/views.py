@@ -60,14 +60,14 @@ class VisibleSpace:
         limit = surface + torch.clamp_min(self.margin_rel * surface, self.margin_m)
         return ok & (surface > 0) & (z <= limit)
 
-    def box_test(self) -> Callable[[np.ndarray, np.ndarray], bool]:
-        """seen(lo_m, hi_m): False only when `contains` rejects every point of the world box
-        [lo_m, hi_m] (3,) [m]. A point it accepts lies on the inner side of six planes (near, far,
-        the image's four sides through the camera centre), so a box with all eight corners
-        outside one of them holds none; and a box wholly in front of the camera projects inside
-        its corners' image rectangle and is no nearer than its nearest corner (z is linear), so
-        one deeper than the surface plus the margin at every pixel of that rectangle is hidden.
-        A millimetre and a pixel of slack cover the float32 of `contains`."""
+    def box_test(self) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+        """seen(lo_m, hi_m) for (B, 3) world boxes [lo_m, hi_m] [m]: (B,) bool, False only where
+        `contains` rejects every point of the box. A point it accepts lies on the inner side of
+        six planes (near, far, the image's four sides through the camera centre), so a box with
+        all eight corners outside one of them holds none; and a box wholly in front of the camera
+        projects inside its corners' image rectangle and is no nearer than its nearest corner (z
+        is linear), so one deeper than the surface plus the margin at every pixel of that
+        rectangle is hidden. A millimetre and a pixel of slack cover the float32 of `contains`."""
         vm = self.viewmat.double().cpu().numpy()
         (fx, _, cx), (_, fy, cy) = self.K.double().cpu().numpy()[:2]
         surface = self.surface_m.double().cpu().numpy()
@@ -81,17 +81,18 @@ class VisibleSpace:
                            [fx, 0, cx + slack_px, 0], [-fx, 0, w + slack_px - cx, 0],
                            [0, fy, cy + slack_px, 0], [0, -fy, h + slack_px - cy, 0]])
 
-        def seen(lo_m: np.ndarray, hi_m: np.ndarray) -> bool:
-            pc = (lo_m + unit * (hi_m - lo_m)) @ vm[:3, :3].T + vm[:3, 3]          # (8, 3) corners
-            if ((pc @ planes[:, :3].T + planes[:, 3]).max(axis=0) < 0).any():
-                return False                      # all corners outside one plane
-            z = pc[:, 2]
-            if z.min() <= self.near_m + slack_m:
-                return True                       # across the near plane: its image is unbounded
-            u, v = pc[:, 0] / z * fx + cx, pc[:, 1] / z * fy + cy
-            u0, u1 = max(int(np.floor(u.min())) - 1, 0), min(int(np.floor(u.max())) + 1, w - 1)
-            v0, v1 = max(int(np.floor(v.min())) - 1, 0), min(int(np.floor(v.max())) + 1, h - 1)
-            return u0 <= u1 and v0 <= v1 and z.min() - slack_m <= limit[v0:v1 + 1, u0:u1 + 1].max()
+        def seen(lo_m: np.ndarray, hi_m: np.ndarray) -> np.ndarray:
+            corners = lo_m[:, None] + unit[None] * (hi_m - lo_m)[:, None]             # (B, 8, 3)
+            pc = corners @ vm[:3, :3].T + vm[:3, 3]
+            out = ((pc @ planes[:, :3].T + planes[:, 3]).max(axis=1) >= 0).all(axis=1)   # no plane has all outside
+            z = pc[..., 2]
+            in_front = out & (z.min(axis=1) > self.near_m + slack_m)   # across the near plane: unbounded, kept
+            for k in np.flatnonzero(in_front):
+                u, v = pc[k, :, 0] / z[k] * fx + cx, pc[k, :, 1] / z[k] * fy + cy
+                u0, u1 = max(int(np.floor(u.min())) - 1, 0), min(int(np.floor(u.max())) + 1, w - 1)
+                v0, v1 = max(int(np.floor(v.min())) - 1, 0), min(int(np.floor(v.max())) + 1, h - 1)
+                out[k] = u0 <= u1 and v0 <= v1 and z[k].min() - slack_m <= limit[v0:v1 + 1, u0:u1 + 1].max()
+            return out
         return seen
 
 
