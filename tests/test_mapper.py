@@ -132,6 +132,25 @@ def test_a_spilled_block_a_keyframe_meets_is_read_once_and_stays_in_ram(tmp_path
     assert dormant.blocks[0].rows is None and dormant.blocks[0].file == block.file
 
 
+def test_dormant_rows_join_the_block_of_their_cell_spilled_or_not(tmp_path):
+    """Three deactivations over two 4 m cells make two blocks, each holding its cell's rows in
+    the order they went dormant, whether the earlier rows were in RAM or only in their file."""
+    from arborsplat_ti.mapping.dormant import DormantSet
+
+    rows = _grid_store(n=600).all_rows()
+    rows.fields["means"] = rows.fields["means"].abs()                # x, y in [0, 1.5]: cell (0, 0)
+    rows.fields["means"][300:, 0] += 4.0                             # the second half one cell over in x
+    parts = [torch.arange(0, 100), torch.arange(300, 450), torch.arange(100, 300), torch.arange(450, 600)]
+    for budget in (float("inf"), 0):
+        dormant = DormantSet(0.1, tmp_path / f"dormant{budget}", ram_budget_bytes=budget)
+        for index in parts:
+            dormant.add(rows.select(index), index)
+        assert len(dormant.blocks) == 2 and len(dormant) == 600
+        ids = [dormant._rows_of(b)[0].ids for b in dormant.blocks]
+        assert torch.equal(ids[0], rows.ids[:300]) and torch.equal(ids[1], rows.ids[300:])
+        assert torch.equal(dormant._rows_of(dormant.blocks[1])[1], torch.arange(300, 600))
+
+
 def test_visible_space_activates_what_the_keyframe_sees():
     """A camera at the origin looking down +z at a wall 4 m away (left half) and sky (right half):
     Gaussians in front of the wall, within its noise margin, or against the sky are seen; those

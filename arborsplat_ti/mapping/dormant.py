@@ -1,14 +1,14 @@
 """The dormant set: Gaussians out of the optimizer, in blocks kept in host RAM up to a budget and
 spilled to files beyond it, so a long route's map does not grow the process.
 
-A block is the Gaussians one deactivation moved out together (rows, Adam moments, ids) whose
-means lie in one `BLOCK_M` x `BLOCK_M` ground-plane cell of the voxel grid, with the 0.1 m voxel
+A block is the dormant Gaussians (rows, Adam moments, ids) whose means lie in one `BLOCK_M` x
+`BLOCK_M` ground-plane cell of the voxel grid, with the 0.1 m voxel
 keys of their means, the voxel-index box of the means and the largest scale [m]. The box and the
 scale stay in RAM for every block (about 100 B a block); the rows of a spilled block live in
 SPILL_DIR/<token>-<n>.pt (torch.save, tensors only) and are read back only when a keyframe or a
 rendered view meets its box. Blocks are cells, not whole deactivations, because a deactivation
 spans a keyframe's view (20 m), so a block of one met every later keyframe in the neighbouring
-alleys and was tested row by row at each (a 250 m serpentine's keyframes grew from 4.1 to 5.8 s);
+alleys and was tested row by row at each (a 250 m serpentine's keyframes grew from 2.2 to 6 s);
 a keyframe's `Region`s (the cells its points touch, its frustum and depth) now pass only the
 blocks that can hold what it takes back. Past `ram_budget_bytes` of in-RAM rows, the blocks a keyframe
 met longest ago are spilled first, so the region around the robot stays in RAM: a spilled block a
@@ -102,16 +102,35 @@ class DormantSet:
         return max(1, int(round(BLOCK_M / self.voxel_size_m)))
 
     def add(self, rows: Rows, keys: torch.Tensor) -> None:
-        """New blocks of host rows (with their voxel keys), one per BLOCK_M cell their means fall
-        in (in cell order, each keeping the rows' order); spills old blocks past the budget."""
+        """Host rows (with their voxel keys) into the block of the BLOCK_M cell each mean falls in:
+        appended to the cell's block (a new block replacing it, read back first if spilled), or a
+        new block for a cell without one; spills old blocks past the budget. One block per cell
+        keeps the blocks as many as the cells the map covers, not cells x deactivations (whose
+        small files made every checkpoint and read-back a thousand torch.save / load calls)."""
         if not len(rows):
             return
-        cells = torch.div(voxel_indices(rows.fields["means"], self.voxel_size_m)[:, :2], self.cell_voxels,
-                          rounding_mode="floor")
-        _, cell_of = torch.unique(cells, dim=0, return_inverse=True)
-        for index in torch.split(torch.argsort(cell_of, stable=True), torch.bincount(cell_of).tolist()):
-            self.blocks.append(self._block(rows.select(index), keys[index]))
+        cv = self.cell_voxels
+        cells = torch.div(voxel_indices(rows.fields["means"], self.voxel_size_m)[:, :2], cv, rounding_mode="floor")
+        uniq, cell_of = torch.unique(cells, dim=0, return_inverse=True)
+        at = {self._cell(b): k for k, b in enumerate(self.blocks)}
+        at.pop(None, None)
+        groups = torch.split(torch.argsort(cell_of, stable=True), torch.bincount(cell_of).tolist())
+        for cell, index in zip(map(tuple, uniq.tolist()), groups):
+            new_rows, new_keys = rows.select(index), keys[index]
+            if cell in at:
+                old_rows, old_keys = self._rows_of(self.blocks[at[cell]])
+                self.blocks[at[cell]] = self._block(Rows.cat([old_rows, new_rows]), torch.cat([old_keys, new_keys]))
+            else:
+                at[cell] = len(self.blocks)
+                self.blocks.append(self._block(new_rows, new_keys))
         self._spill_past_budget()
+
+    def _cell(self, b: DormantBlock) -> tuple[int, int] | None:
+        """The BLOCK_M cell (x, y) of a block; None for one spanning several (from a checkpoint
+        of before blocks were cells: it is never appended to)."""
+        cv = self.cell_voxels
+        c_lo, c_hi = (int(b.lo[0]) // cv, int(b.lo[1]) // cv), (int(b.hi[0]) // cv, int(b.hi[1]) // cv)
+        return c_lo if c_lo == c_hi else None
 
     def take_returning(self, regions: list[Region],
                        returns: Callable[[Rows, torch.Tensor, set[str]], torch.Tensor]) -> tuple[list[Rows], int]:
