@@ -151,6 +151,17 @@ def test_dormant_rows_join_the_block_of_their_cell_spilled_or_not(tmp_path):
         assert torch.equal(dormant._rows_of(dormant.blocks[1])[1], torch.arange(300, 600))
 
 
+def test_a_keyframes_points_meet_the_blocks_of_the_cells_they_touch():
+    from arborsplat_ti.mapping.dormant import DormantSet
+
+    near = DormantSet(0.1).near_voxels(np.array([[5, 5, 0], [45, 130, 3]]))    # cells (0, 0) and (1, 3)
+    lo = np.array([[0, 0, 0], [40, 0, 0], [40, 120, 0], [0, 40, 0], [41, 121, 9]])
+    hi = np.array([[39, 39, 2], [79, 39, 2], [79, 159, 2], [79, 159, 2], [42, 122, 9]])
+    # cell (0, 0); (1, 0) untouched; (1, 3); a block over six cells, one touched (from an old
+    # checkpoint); in cell (1, 3) but above the points' box
+    assert near(lo, hi).tolist() == [True, False, True, True, False]
+
+
 def test_visible_space_activates_what_the_keyframe_sees():
     """A camera at the origin looking down +z at a wall 4 m away (left half) and sky (right half):
     Gaussians in front of the wall, within its noise margin, or against the sky are seen; those

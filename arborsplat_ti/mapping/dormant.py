@@ -125,6 +125,25 @@ class DormantSet:
                 self.blocks.append(self._block(new_rows, new_keys))
         self._spill_past_budget()
 
+    def near_voxels(self, voxels: np.ndarray) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+        """The `Region` predicate of (P, 3) int voxel indices (a keyframe's points): blocks in
+        their box and in a cell one of them falls in (a block spanning several cells, from a
+        checkpoint of before blocks were cells, is asked about each of its cells)."""
+        cv = self.cell_voxels
+        v_lo, v_hi = voxels.min(axis=0), voxels.max(axis=0)
+        cells = np.unique(np.floor_divide(voxels[:, :2], cv), axis=0)                    # (C, 2)
+        key = lambda c: c[:, 0].astype(np.int64) * (1 << 32) + c[:, 1].astype(np.int64)  # noqa: E731
+
+        def near(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+            out = (hi >= v_lo).all(axis=1) & (lo <= v_hi).all(axis=1)
+            c_lo, c_hi = np.floor_divide(lo[:, :2], cv), np.floor_divide(hi[:, :2], cv)
+            one = out & (c_lo == c_hi).all(axis=1)
+            out[one] = np.isin(key(c_lo[one]), key(cells))
+            for k in np.flatnonzero(out & ~one):
+                out[k] = bool(((cells >= c_lo[k]) & (cells <= c_hi[k])).all(axis=1).any())
+            return out
+        return near
+
     def _cell(self, b: DormantBlock) -> tuple[int, int] | None:
         """The BLOCK_M cell (x, y) of a block; None for one spanning several (from a checkpoint
         of before blocks were cells: it is never appended to)."""

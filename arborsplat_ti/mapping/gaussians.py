@@ -17,8 +17,8 @@ Adam step counter stays with the optimizer: torch's Adam keeps one counter per p
 not per row, so a Gaussian that comes back resumes its moments under the running counter (as
 rows added by 3DGS densification join with zero moments under it).
 
-The dormant set (dormant.DormantSet) is a list of blocks, one per deactivation and 4 m ground
-cell, each with the voxel-index bounding box of its means. A keyframe tests only blocks that can
+The dormant set (dormant.DormantSet) is a list of blocks, one per 4 m ground cell, each with the
+voxel-index bounding box of its means. A keyframe tests only blocks that can
 hold what it takes back (a cell its points touch; for the visible-space test, a box in its frustum
 not hidden everywhere behind its observed surface); a block with returning rows is rewritten
 without them, others are not touched. So a swap costs memory and time in proportion to
@@ -51,12 +51,6 @@ if TYPE_CHECKING:
     from .views import VisibleSpace
 
 FIELDS = ("means", "log_scales", "quats", "opacity_logits", "sh_dc", "sh_rest", "sem_logits")
-
-
-def _rows_in(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(N,) whether each row of the (N, 2) int array `a` is a row of the (M, 2) int array `b`."""
-    key = lambda x: x[:, 0].astype(np.int64) * (1 << 32) + x[:, 1].astype(np.int64)  # noqa: E731
-    return np.isin(key(a), key(b))
 
 
 def row_shapes(sh_degree: int, num_classes: int = NUM_CLASSES) -> dict[str, tuple[int, ...]]:
@@ -240,23 +234,7 @@ class GaussianStore:
         # box), the view (frustum and depth: `VisibleSpace.box_test`)
         regions = []
         if pts.shape[0]:
-            pvox = voxel_indices(pts, vs).cpu()
-            plo, phi = pvox.min(0).values.numpy(), pvox.max(0).values.numpy()
-            cell = self.dormant.cell_voxels
-            point_cells = np.unique(np.floor_divide(pvox[:, :2].numpy(), cell), axis=0)     # (P, 2)
-
-            def near_points(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-                """Blocks in the points' box and in a cell they touch (a block spanning several
-                cells, from before blocks were cells, is asked about each)."""
-                near = (hi >= plo).all(axis=1) & (lo <= phi).all(axis=1)
-                c_lo, c_hi = np.floor_divide(lo[:, :2], cell), np.floor_divide(hi[:, :2], cell)
-                one = near & (c_lo == c_hi).all(axis=1)
-                near[one] = _rows_in(c_lo[one], point_cells)
-                for k in np.flatnonzero(near & ~one):
-                    inside = (point_cells >= c_lo[k]).all(axis=1) & (point_cells <= c_hi[k]).all(axis=1)
-                    near[k] = bool(inside.any())
-                return near
-            regions.append(("points", near_points))
+            regions.append(("points", self.dormant.near_voxels(voxel_indices(pts, vs).cpu().numpy())))
         if visible is not None:
             seen = visible.box_test()
             regions.append(("view", lambda lo, hi: seen(lo * vs, (hi + 1) * vs)))
