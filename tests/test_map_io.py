@@ -65,11 +65,14 @@ def test_ply_round_trip_is_exact_and_has_the_3dgs_layout(tmp_path, sh_degree):
     want = store.all_rows()
     for name in FIELDS:
         assert torch.equal(rows.fields[name], want.fields[name]), name
-    # the store loaded from the file holds every Gaussian in its dormant set
+    # the store loaded from the file holds every Gaussian in its dormant set (in blocks by ground
+    # cell; its ids number them in the file's order)
     loaded = load_map(path)
     assert loaded.n_active == 0 and loaded.n_dormant == len(store)
+    got = loaded.all_rows()
+    in_file_order = torch.argsort(got.ids)
     for name in FIELDS:
-        assert torch.equal(loaded.all_rows().fields[name], want.fields[name])
+        assert torch.equal(got.fields[name][in_file_order], want.fields[name])
 
 
 def test_colour_and_opacity_conventions_in_the_ply(tmp_path):
