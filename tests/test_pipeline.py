@@ -137,13 +137,16 @@ def test_frame_records_reproduce_the_pooled_metrics(full_run, capsys):
 def test_resume_after_ctrl_c_matches_uninterrupted_run(sequence, full_run, tmp_path):
     out = tmp_path / "resumed"
     proc = map_cli(sequence, "--out", out, "--steps-per-keyframe", STEPS, "--quiet", wait=False)
+    # Ctrl-C once 3 keyframes are mapped: the run writes a keyframe's labels before mapping it and
+    # checkpoints after each keyframe in the deterministic mode, so a fifth label file means the
+    # checkpoint holds at least 4. Counting files is cheap enough to poll often on a loaded machine.
+    labels = out / "labels" / "train"
     t0 = time.time()
-    while proc.poll() is None and time.time() - t0 < 600:     # Ctrl-C once 3 keyframes are mapped
-        ckpt = out / "checkpoint.pt"
-        if ckpt.is_file() and load_checkpoint(ckpt)["keyframes_done"] >= 3:
+    while proc.poll() is None and time.time() - t0 < 600:
+        if labels.is_dir() and sum(1 for _ in labels.glob("*.png")) >= 5:
             proc.send_signal(signal.SIGINT)
             break
-        time.sleep(0.5)
+        time.sleep(0.02)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err[-3000:]
     assert "--resume" in err and (out / "map.ply").is_file()     # the map so far is kept
