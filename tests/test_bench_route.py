@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from arborsplat_ti.bench.route import _tenths, _tree_rss_kb
+from arborsplat_ti.bench.route import _keyframe_times, _tenths, _tree_rss_kb
 
 
 def test_tree_memory_counts_the_children():
@@ -29,11 +29,20 @@ def test_tree_memory_counts_the_children():
 
 
 def test_tenths_of_a_route():
-    seconds = [1.0] * 10 + [2.0] * 80 + [3.0] * 10     # 100 keyframes: 1 s, then 2 s, last tenth 3 s
-    t = _tenths(seconds)
+    # 100 keyframes (after the first, which compiles): 1 s, then 2 s, the last tenth 3 s, while the
+    # pairs grow with the time, so the time per pair stays 100 ns
+    seconds = [1.0] * 10 + [2.0] * 80 + [3.0] * 10
+    records = [{"seconds": {"activate": 0.1 * s, "optimize": 0.8 * s}, "n_active_peak": int(1e4 * s),
+                "pairs": int(8e6 * s)} for s in [9.0] + seconds]
+    t = _keyframe_times({"records": records, "extra": [{"main_s": s} for s in [9.0] + seconds]})
     assert t["keyframe_s_median"] == {"first_tenth": 1.0, "middle_tenth": 2.0, "last_tenth": 3.0}
     assert t["last_over_first"] == pytest.approx(3.0)
-    assert _tenths([5.0, 7.0])["keyframe_s_median"] == {"first_tenth": 5.0, "middle_tenth": 7.0, "last_tenth": 7.0}
+    assert t["activate_s_median"] == pytest.approx({"first_tenth": 0.1, "middle_tenth": 0.2, "last_tenth": 0.3})
+    assert t["n_active_median"] == {"first_tenth": 1e4, "middle_tenth": 2e4, "last_tenth": 3e4}
+    assert t["mpairs_median"] == {"first_tenth": 8.0, "middle_tenth": 16.0, "last_tenth": 24.0}
+    assert t["optimize_ns_per_pair_median"] == pytest.approx({"first_tenth": 100.0, "middle_tenth": 100.0,
+                                                             "last_tenth": 100.0})
+    assert _tenths([5.0, 7.0]) == {"first_tenth": 5.0, "middle_tenth": 7.0, "last_tenth": 7.0}
 
 
 def test_a_benchmark_prints_only_its_json():

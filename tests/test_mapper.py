@@ -523,9 +523,13 @@ def test_schedules_fixed_and_until_next(sequence):
     def after_four():
         calls.append(1)
         return len(calls) >= 4
-    assert Mapper(cfg).process_keyframe(view, should_stop=after_four).steps == 4
+    four = Mapper(cfg).process_keyframe(view, should_stop=after_four)
+    assert four.steps == 4
     # a keyframe that is already due still gets one step
-    assert Mapper(cfg).process_keyframe(view, should_stop=lambda: True).steps == 1
+    one = Mapper(cfg).process_keyframe(view, should_stop=lambda: True)
+    assert one.steps == 1
+    # the work its steps did: composited pairs, forward and backward, growing with the steps
+    assert 0 < one.pairs < four.pairs <= 5 * one.pairs
     m = Mapper(cfg)
     t0 = time.perf_counter()
     r = m.process_keyframe(view, should_stop=lambda: time.perf_counter() >= t0 + 1.0)

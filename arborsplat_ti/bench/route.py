@@ -13,7 +13,9 @@ frame as it renders it, so a long sequence never sits in memory. Reports, as JSO
   over the run, its label and fusion workers, sampled);
 - time per keyframe (the run's main-thread wall time per training keyframe, run.json
   `train_views.extra[].main_s`; the first keyframe, which compiles the kernels, left out): medians
-  over the first, middle and last tenth of the keyframes, and last / first;
+  over the first, middle and last tenth of the keyframes, and last / first; the same medians of
+  the mapper's activation and optimisation seconds, active Gaussians, composited pairs (forward
+  + backward, millions) and optimisation nanoseconds per pair;
 - Gaussians in all and at most active, and where the dormant ones ended (run.json `dormant`): in
   RAM or only in RUN/dormant/, with bytes per dormant Gaussian in RAM (the in-RAM rows' tensors)
   and on disk (the block files; every block has one).
@@ -112,13 +114,30 @@ def _map(seq: Path, run: Path, overrides: list[str]) -> dict:
     return {"wall_s": time.perf_counter() - t0, "peak_rss_mb": hwm / 1024, "peak_tree_rss_mb": tree / 1024}
 
 
-def _tenths(seconds: list[float]) -> dict:
-    n = len(seconds)
+def _tenths(values: list[float]) -> dict[str, float]:
+    """Medians over the first, middle and last tenth of a per-keyframe series."""
+    n = len(values)
     k = max(1, n // 10)
-    first, middle, last = seconds[:k], seconds[n // 2 - k // 2: n // 2 - k // 2 + k], seconds[-k:]
-    med = {"first_tenth": statistics.median(first), "middle_tenth": statistics.median(middle),
-           "last_tenth": statistics.median(last)}
-    return {"keyframe_s_median": med, "last_over_first": med["last_tenth"] / med["first_tenth"]}
+    first, middle, last = values[:k], values[n // 2 - k // 2: n // 2 - k // 2 + k], values[-k:]
+    return {"first_tenth": statistics.median(first), "middle_tenth": statistics.median(middle),
+            "last_tenth": statistics.median(last)}
+
+
+def _keyframe_times(train_views: dict) -> dict:
+    """Time per keyframe along the route, and what it is made of: the mapper's activation and
+    optimisation, the active set and the pairs the steps composited (time per pair flat means the
+    time follows what the keyframe sees, not the route behind it). The first keyframe, which
+    compiles the kernels, is left out."""
+    records, extra = train_views["records"][1:], train_views["extra"][1:]
+    seconds = _tenths([e["main_s"] for e in extra])
+    return {
+        "keyframe_s_median": seconds, "last_over_first": seconds["last_tenth"] / seconds["first_tenth"],
+        "activate_s_median": _tenths([r["seconds"]["activate"] for r in records]),
+        "optimize_s_median": _tenths([r["seconds"]["optimize"] for r in records]),
+        "n_active_median": _tenths([r["n_active_peak"] for r in records]),
+        "mpairs_median": _tenths([r["pairs"] / 1e6 for r in records]),
+        "optimize_ns_per_pair_median": _tenths([1e9 * r["seconds"]["optimize"] / max(r["pairs"], 1) for r in records]),
+    }
 
 
 def _dormant(summary: dict) -> dict:
@@ -138,7 +157,6 @@ def run(args) -> dict:
         proc = _map(seq, run_dir, args.set)
         metrics = json.loads((run_dir / "metrics.json").read_text())
         info = json.loads((run_dir / "run.json").read_text())
-    seconds = [e["main_s"] for e in info["train_views"]["extra"][1:]]
     dormant = _dormant(info["dormant"])
     return {
         "benchmark": "route", "length_m": args.length_m, "alleys": alleys, "sequence": str(seq),
@@ -146,6 +164,6 @@ def run(args) -> dict:
         "overrides": args.set, "keyframes": metrics["n_keyframes_train"], "n_gaussians": metrics["n_gaussians"],
         "max_active": metrics["max_active_gaussians"], **proc,
         "mapping_wall_s": metrics["wall_s"],          # the run before its evaluation (wall_s: both)
-        **_tenths(seconds), "dormant": dormant,
+        **_keyframe_times(info["train_views"]), "dormant": dormant,
         "psnr_train_db": metrics["psnr_train_db"], "miou_tv": metrics["miou_tv"],
     }

@@ -55,7 +55,7 @@ class TrainingViewScore:
             "densified_per_class": result.refine.selected_per_class,
             "n_active_peak": result.n_active_peak, "n_active": result.n_active, "n_dormant": result.n_dormant,
             "loss_first": result.loss_first, "loss_last": result.loss_last, "weights": result.weights,
-            "seconds": {k: round(v, 4) for k, v in result.seconds.items()},
+            "seconds": {k: round(v, 4) for k, v in result.seconds.items()}, "pairs": result.pairs,
         })
         s = float(ssim(result.render, view.image, self.window))
         lp = self.lpips(result.render, view.image) if self.lpips is not None else None

@@ -49,12 +49,19 @@ BLOCK_M = 4.0        # ground-plane cell of a block [m]: a few per keyframe view
 Region = tuple[str, Callable[[np.ndarray, np.ndarray], np.ndarray]]
 
 
+def cell_keys(cells):
+    """(n, 2) int64 ground cells (numpy or torch) -> (n,) int64 keys that sort as the cells do,
+    x first (|y| < 2^31)."""
+    return cells[:, 0] * (1 << 32) + cells[:, 1]
+
+
 @dataclass
 class DormantBlock:
     n: int
-    lo: np.ndarray                 # (3,) int64 smallest voxel index of any mean
-    hi: np.ndarray                 # (3,) int64 largest
-    max_scale_m: float             # largest exp(log_scale) of any row: how far one reaches beyond the box
+    lo: np.ndarray                 # (3,) int64 voxel index no larger than any mean's (a bound: rows
+                                   # that left the block may have set it, which only costs a test)
+    hi: np.ndarray                 # (3,) int64 no smaller than any mean's
+    max_scale_m: float             # at least the largest exp(log_scale) of any row: how far one reaches beyond the box
     rows: Rows | None              # in RAM, or None when spilled
     keys: torch.Tensor | None      # (n,) int64 voxel keys of the means (fixed while dormant), or None
     file: str | None = None        # its file in the spill folder, once written
@@ -110,16 +117,19 @@ class DormantSet:
         if not len(rows):
             return
         cv = self.cell_voxels
-        cells = torch.div(voxel_indices(rows.fields["means"], self.voxel_size_m)[:, :2], cv, rounding_mode="floor")
-        uniq, cell_of = torch.unique(cells, dim=0, return_inverse=True)
+        cells = torch.div(voxel_indices(rows.fields["means"], self.voxel_size_m)[:, :2].long(), cv, rounding_mode="floor")
+        _, cell_of = torch.unique(cell_keys(cells), return_inverse=True)     # cells in (x, y) order
         at = {self._cell(b): k for k, b in enumerate(self.blocks)}
         at.pop(None, None)
         groups = torch.split(torch.argsort(cell_of, stable=True), torch.bincount(cell_of).tolist())
-        for cell, index in zip(map(tuple, uniq.tolist()), groups):
+        for index in groups:
+            cell = tuple(cells[index[0]].tolist())
             new_rows, new_keys = rows.select(index), keys[index]
             if cell in at:
-                old_rows, old_keys = self._rows_of(self.blocks[at[cell]])
-                self.blocks[at[cell]] = self._block(Rows.cat([old_rows, new_rows]), torch.cat([old_keys, new_keys]))
+                old = self.blocks[at[cell]]
+                old_rows, old_keys = self._rows_of(old)
+                self.blocks[at[cell]] = self._joined(old, self._block(new_rows, new_keys), Rows.cat([old_rows, new_rows]),
+                                                     torch.cat([old_keys, new_keys]))
             else:
                 at[cell] = len(self.blocks)
                 self.blocks.append(self._block(new_rows, new_keys))
@@ -131,14 +141,15 @@ class DormantSet:
         checkpoint of before blocks were cells, is asked about each of its cells)."""
         cv = self.cell_voxels
         v_lo, v_hi = voxels.min(axis=0), voxels.max(axis=0)
-        cells = np.unique(np.floor_divide(voxels[:, :2], cv), axis=0)                    # (C, 2)
-        key = lambda c: c[:, 0].astype(np.int64) * (1 << 32) + c[:, 1].astype(np.int64)  # noqa: E731
+        cells = np.floor_divide(voxels[:, :2].astype(np.int64), cv)
+        _, first = np.unique(cell_keys(cells), return_index=True)
+        cells = cells[first]                                                              # (C, 2)
 
         def near(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
             out = (hi >= v_lo).all(axis=1) & (lo <= v_hi).all(axis=1)
             c_lo, c_hi = np.floor_divide(lo[:, :2], cv), np.floor_divide(hi[:, :2], cv)
             one = out & (c_lo == c_hi).all(axis=1)
-            out[one] = np.isin(key(c_lo[one]), key(cells))
+            out[one] = np.isin(cell_keys(c_lo[one].astype(np.int64)), cell_keys(cells))
             for k in np.flatnonzero(out & ~one):
                 out[k] = bool(((cells >= c_lo[k]) & (cells <= c_hi[k])).all(axis=1).any())
             return out
@@ -178,8 +189,10 @@ class DormantSet:
                 kept.append(b)
                 continue
             returning.append(rows.select(back))
-            if not back.all():                   # the rest: a new block, in RAM (it is near the robot)
-                kept.append(self._block(rows.select(~back), keys[~back]))
+            if not back.all():                   # the rest: a new block in RAM (it is near the robot),
+                rest = ~back                       # within the old one's box
+                kept.append(DormantBlock(int(rest.sum()), b.lo, b.hi, b.max_scale_m, rows.select(rest), keys[rest],
+                                         last_met=self.activations))
         self.blocks = kept
         self._spill_past_budget()
         return returning, tested
@@ -204,6 +217,11 @@ class DormantSet:
         scale = float(torch.exp(rows.fields["log_scales"].max()))
         return DormantBlock(len(rows), vox.min(0).values.numpy(), vox.max(0).values.numpy(), scale, rows, keys,
                             last_met=self.activations)
+
+    def _joined(self, a: DormantBlock, b: DormantBlock, rows: Rows, keys: torch.Tensor) -> DormantBlock:
+        """A new block of `rows` (a's rows then b's) within the union of their boxes."""
+        return DormantBlock(a.n + b.n, np.minimum(a.lo, b.lo), np.maximum(a.hi, b.hi), max(a.max_scale_m, b.max_scale_m),
+                            rows, keys, last_met=self.activations)
 
     def _rows_of(self, b: DormantBlock) -> tuple[Rows, torch.Tensor]:
         if b.rows is not None:

@@ -60,6 +60,7 @@ class KeyframeResult:
     weights: dict[str, float]           # loss weights 0.5 exp(-v_k) after the keyframe
     seconds: dict[str, float] = field(default_factory=dict)  # activate, confidence, seed, optimize, evaluate, refine
     replayed: int = 0                   # of the steps, those on past keyframes (replay)
+    pairs: int = 0                      # Gaussian-pixel pairs its steps composited (forward + backward)
 
 
 def store_lrs(cfg: MapperConfig) -> dict[str, float]:
@@ -95,6 +96,8 @@ class Mapper:
                                      keep_images=cfg.replay_geometry or cfg.refine_steps > 0)
         self.keyframes_done = 0
         self.final_pass_done = False
+        self.pairs_composited = 0         # Gaussian-pixel pairs the optimisation steps composited,
+                                          # forward + backward: the work a step's time follows
 
     # ------------------------------------------------------------------------------------------
     def process_keyframe(self, view: KeyframeView,
@@ -113,7 +116,7 @@ class Mapper:
         seeded = seed_gaussians(self.store, view, self.cfg)           # new Gaussians in voxels no active one holds
         t["seed"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        peak = self.store.n_active
+        peak, pairs = self.store.n_active, self.pairs_composited
         stats = DensifyStats.zeros(peak, self.device)
         first, last, steps, replayed = None, None, 0, 0
         while True:                                                   # 7. optimize until next / N steps
@@ -138,7 +141,8 @@ class Mapper:
         self.keyframes_done += 1
         peak = max(peak, self.store.n_active)
         return KeyframeResult(view.stamp_ns, steps, swap, seeded, refined, first, last, psnr, labels, render, peak,
-                              self.store.n_active, self.store.n_dormant, self.balancer.weights(), t, replayed)
+                              self.store.n_active, self.store.n_dormant, self.balancer.weights(), t, replayed,
+                              self.pairs_composited - pairs)
 
     def final_pass(self) -> dict[str, float]:
         """The optional pass over all keyframes after the traversal (`refine_steps` steps, as the
@@ -275,7 +279,9 @@ class Mapper:
         total.backward()
         if stats is not None:
             stats.accumulate(out.means2d_grad, out.visible, out.radii, view.width, view.height)
-        visible = out.visible if sem is None or sem is out else (out.visible | sem.visible)
+        passes = [out] if sem is None or sem is out else [out, sem]
+        visible = out.visible if len(passes) == 1 else (out.visible | sem.visible)
+        self.pairs_composited += sum(r.stats.pairs_forward + r.stats.pairs_backward for r in passes)
         self.store.step(visible, None if geometry else ("sem_logits",))
         if geometry:
             self.balancer_opt.step()

@@ -20,10 +20,13 @@ class Rows:
         return int(self.ids.shape[0])
 
     def select(self, index: torch.Tensor) -> "Rows":
-        """Rows at a bool mask or an index tensor."""
-        return Rows({k: v[index] for k, v in self.fields.items()},
-                    {k: v[index] for k, v in self.exp_avg.items()},
-                    {k: v[index] for k, v in self.exp_avg_sq.items()}, self.ids[index])
+        """Rows at a bool mask or an index tensor. A mask becomes indices once: a bool mask indexes
+        each of the ~20 tensors by finding its True rows again (2.5x the time on the CPU)."""
+        if index.dtype == torch.bool:
+            index = torch.nonzero(index).squeeze(1)
+        pick = lambda v: v.index_select(0, index)       # noqa: E731
+        return Rows({k: pick(v) for k, v in self.fields.items()}, {k: pick(v) for k, v in self.exp_avg.items()},
+                    {k: pick(v) for k, v in self.exp_avg_sq.items()}, pick(self.ids))
 
     def to(self, device) -> "Rows":
         return Rows({k: v.to(device) for k, v in self.fields.items()},
