@@ -124,15 +124,12 @@ class DormantSet:
         groups = torch.split(torch.argsort(cell_of, stable=True), torch.bincount(cell_of).tolist())
         for index in groups:
             cell = tuple(cells[index[0]].tolist())
-            new_rows, new_keys = rows.select(index), keys[index]
+            block = self._block(rows.select(index), keys[index])
             if cell in at:
-                old = self.blocks[at[cell]]
-                old_rows, old_keys = self._rows_of(old)
-                self.blocks[at[cell]] = self._joined(old, self._block(new_rows, new_keys), Rows.cat([old_rows, new_rows]),
-                                                     torch.cat([old_keys, new_keys]))
+                self.blocks[at[cell]] = self._joined(self.blocks[at[cell]], block)
             else:
                 at[cell] = len(self.blocks)
-                self.blocks.append(self._block(new_rows, new_keys))
+                self.blocks.append(block)
         self._spill_past_budget()
 
     def near_voxels(self, voxels: np.ndarray) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
@@ -218,10 +215,12 @@ class DormantSet:
         return DormantBlock(len(rows), vox.min(0).values.numpy(), vox.max(0).values.numpy(), scale, rows, keys,
                             last_met=self.activations)
 
-    def _joined(self, a: DormantBlock, b: DormantBlock, rows: Rows, keys: torch.Tensor) -> DormantBlock:
-        """A new block of `rows` (a's rows then b's) within the union of their boxes."""
+    def _joined(self, a: DormantBlock, b: DormantBlock) -> DormantBlock:
+        """A new block in RAM of a's rows (read back if spilled) then b's, within the union of
+        their boxes (no pass over a's rows to box them again)."""
+        (a_rows, a_keys), (b_rows, b_keys) = self._rows_of(a), self._rows_of(b)
         return DormantBlock(a.n + b.n, np.minimum(a.lo, b.lo), np.maximum(a.hi, b.hi), max(a.max_scale_m, b.max_scale_m),
-                            rows, keys, last_met=self.activations)
+                            Rows.cat([a_rows, b_rows]), torch.cat([a_keys, b_keys]), last_met=self.activations)
 
     def _rows_of(self, b: DormantBlock) -> tuple[Rows, torch.Tensor]:
         if b.rows is not None:
