@@ -46,7 +46,11 @@ ABLATION_COLUMNS = (("TV struct.", "struct_miou_tv"), ("TV trunk", ("iou_tv", "t
 PRESET_COLUMNS = (("ATE train [m]", "ate_train_m"), ("ATE val [m]", "ate_val_m"),
                   ("PSNR train [dB]", "psnr_train_db"), ("PSNR val [dB]", "psnr_val_db"),
                   ("TV mIoU", "miou_tv"), ("HO mIoU", "miou_ho"), ("HO struct.", "struct_miou_ho"),
-                  ("cloud naive", "cloud_struct_miou_naive"), ("cloud fused", "cloud_struct_miou_fused"))
+                  ("cloud naive", "cloud_struct_miou_naive"), ("cloud fused", "cloud_struct_miou_fused"),
+                  # the multi-view ceilings (evaluation.multiview)
+                  ("TV supervision", "miou_tv_supervision"), ("TV vote", "miou_tv_multiview_vote"),
+                  ("HO seen share", "ho_multiview_coverage"), ("HO on seen: map", "miou_ho_seen"),
+                  ("HO on seen: vote", "miou_ho_seen_vote"))
 
 
 @dataclass

@@ -20,7 +20,7 @@ from arborsplat_ti.evaluation.semantic import ConfusionMatrix
 from arborsplat_ti.config import RunConfig
 from arborsplat_ti.mapping import MapperConfig, Mapper, apply_variant, prepare_view
 from arborsplat_ti.mapping.gaussians import FIELDS, GaussianStore
-from arborsplat_ti.mapping.losses import LossBalancer, normalized_logits, photometric_loss, semantic_loss
+from arborsplat_ti.mapping.losses import LossBalancer, depth_loss, normalized_logits, photometric_loss, semantic_loss
 from arborsplat_ti.mapping.map_io import load_checkpoint, read_map_ply
 from arborsplat_ti.mapping.refinement import DensifyStats, refine
 from arborsplat_ti.imaging import photometric_target
@@ -325,6 +325,11 @@ def test_losses_match_their_definitions():
     assert math.isclose(float(total), 0.5 * 0.3 + 0.5 * math.exp(2.5) * 0.7 - 1.25, rel_tol=1e-6)
     assert list(dict(bal.named_parameters())) == ["v_photo"]
     assert list(dict(LossBalancer(learn_v_sem=True).named_parameters())) == ["v_photo", "v_sem"]
+    # L_d: |sum w z - A d| / d over the pixels with a depth; none: zero
+    D, d = torch.tensor([[2.0, 0.5], [9.0, 1.0]]), torch.tensor([[4.0, 0.0], [3.0, 2.0]])
+    A2 = torch.tensor([[0.5, 0.3], [1.0, 0.25]])
+    assert math.isclose(float(depth_loss(D, A2, d)), (0.0 + 6.0 / 3.0 + 0.5 / 2.0) / 3, rel_tol=1e-6)
+    assert float(depth_loss(D, A2, torch.zeros(2, 2))) == 0.0
     # L_c = 0.8 L1 + 0.2 (1 - SSIM); SSIM of an image with itself is 1
     from arborsplat_ti.mapping.losses import gaussian_window, ssim
     img = torch.rand(20, 30, 3)
@@ -507,6 +512,20 @@ def test_switches_change_what_they_claim(sequence):
     want = float(m.balancer(photometric_loss(out.color, v_cor.image, m.window), l_plain))
     got = m.optimize_step(v_cor, DensifyStats.zeros(m.store.n_active, "cpu"))["total"]
     assert math.isclose(got, want, rel_tol=1e-5) and not math.isclose(float(l_plain), float(l_norm), rel_tol=1e-3)
+    # the depth term: the view carries the stereo depth at the render size, and the step adds L_d
+    deep = apply_variant(base, "depth")
+    v_deep = next(_views(sequence, deep, 1))
+    assert v_cor.depth_m is None and v_deep.depth_m.shape == (deep.render_height, deep.render_width)
+    assert (v_deep.depth_m > 0).float().mean() > 0.3 and float(v_deep.depth_m.max()) <= deep.max_stereo_depth_m
+    m = Mapper(deep)
+    m.store.activate(v_deep.points_world)
+    seed_gaussians(m.store, v_deep, m.cfg)
+    out, sem = m.render(v_deep)
+    want = float(m.balancer(photometric_loss(out.color, v_deep.image, m.window),
+                            semantic_loss(sem.logits, sem.alpha, v_deep.labels))
+                 + deep.depth_weight * depth_loss(out.depth, out.alpha, v_deep.depth_m))
+    got = m.optimize_step(v_deep, DensifyStats.zeros(m.store.n_active, "cpu"))["total"]
+    assert math.isclose(got, want, rel_tol=1e-5)
     # a zero cap on sky: no sky candidate is densified
     capped = dataclasses.replace(base, class_caps={"sky": 0.0, "ground": 0.0})
     _, r = _map(sequence, capped, 2)

@@ -3,7 +3,8 @@ three cameras 0.2 m apart looking at a wall 5 m ahead, sky above it."""
 import numpy as np
 
 from arborsplat_ti.classes import GROUND, SKY, TRUNK, CANOPY
-from arborsplat_ti.evaluation.multiview import VoteView, score_vote, vote_labels
+from arborsplat_ti.classes import IGNORE
+from arborsplat_ti.evaluation.multiview import VoteView, score_held_out_vote, score_vote, vote_labels
 
 W, H, F = 20, 12, 20.0
 K = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1.0]])
@@ -84,3 +85,25 @@ def test_only_the_keyframes_sharing_most_of_the_view_vote():
     voted, n = vote_labels([_view(0.0, wrong, depth), *farther, *near], 0)
     assert n.max() == MAX_VOTERS + 1
     assert (voted[5:8, 8:12] == GROUND).all()
+
+
+def test_held_out_pixels_get_the_training_vote_and_unseen_ones_no_label():
+    depth, right = _wall()
+    wrong = right.copy()
+    wrong[5:8, 8:12] = TRUNK
+    train = [_view(0.0, wrong, depth), _view(0.2, right, depth), _view(0.4, right, depth)]
+    # a held-out camera 2 m to the right: its right-hand columns look past every training image's
+    # edge (the wall there is unseen); its own labels are not used
+    held_out = _view(2.0, np.full((H, W), IGNORE, np.uint8), depth)
+    held_out.stamp_ns = 7
+    score = score_held_out_vote(train, [held_out])
+    seen = score.seen_masks[7]
+    # the wall point of the held-out column u is at x = 2 + (u + 0.5 - 10) / 4 m; the rightmost
+    # training camera (x = 0.4) images it at column 10 + 4 (x - 0.4), inside the image for u <= 13
+    assert seen[3:, :14].all() and not seen[3:, 14:].any()
+    assert seen[:3].all()                               # sky: a direction every training camera sees
+    assert score.coverage == seen.mean()
+    # where seen, the two right views outvote the wrong one: the vote is perfect there ...
+    assert score.seen_vote.miou() == 1.0
+    # ... and the unseen wall is counted wrong: ground IoU = seen ground / all ground
+    assert abs(score.vote.iou()[GROUND] - 14 / 20) < 1e-12 and score.vote.iou()[SKY] == 1.0

@@ -79,6 +79,10 @@ def test_metrics_present_and_sane(full_run):
     # the multi-view ceiling (issue 15) starts from the supervision the map was trained on
     assert m["miou_tv_supervision"] == m["target_miou_tv"] and m["multiview_vote_views_per_pixel"] > 1
     assert 0.1 < m["miou_tv_multiview_vote"] <= 1.0
+    # and the held-out one: the training keyframes see part of the held-out views, not all of them
+    assert 0.2 < m["ho_multiview_coverage"] < 1.0
+    assert 0.1 < m["miou_ho_seen_vote"] <= 1.0 and m["miou_ho_multiview_vote"] <= m["miou_ho_seen_vote"]
+    assert 0.1 < m["miou_ho_seen"] <= 1.0
     assert 0 < m["max_active_gaussians"] <= m["n_gaussians"]
 
 

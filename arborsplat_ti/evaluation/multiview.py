@@ -1,5 +1,5 @@
-"""The multi-view ceiling of the training views: what a majority vote over every keyframe's
-supervision labels reaches at each training keyframe (issue 15, item 1).
+"""The multi-view ceilings: what a majority vote over the training keyframes' supervision labels
+reaches at each training keyframe (issue 15, item 1) and at each held-out keyframe.
 
 Each training keyframe's pixel (at the label resolution) is lifted with the ground-truth depth at
 its centre into the world at the ground-truth camera pose and projected into every other
@@ -10,6 +10,10 @@ occluded), that keyframe's supervision label there is one vote. Pixels without g
 own label is a vote too and wins ties; a pixel with no vote keeps its own label (ignore included,
 which counts as wrong, as in every score here). The vote labels and the supervision itself are
 scored against the ground-truth labels with the pooled confusion matrix of `evaluation.semantic`.
+
+A held-out keyframe has no vote of its own: its pixels get the training keyframes' majority where
+one sees them, and no label elsewhere, so the held-out vote also measures how much of the
+held-out views the training traversal saw at all (`HeldOutVoteScore.coverage`).
 
 This uses ground truth twice (depth and poses), so it is a ceiling for a map that learns from
 these labels, not a method: it says how much of the supervision's per-frame error several views
@@ -50,6 +54,7 @@ class VoteView:
     depth_m: np.ndarray        # (h, w) float32 ground-truth depth along z [m], 0 = none (sky)
     labels: np.ndarray         # (h, w) uint8 supervision labels (255 = ignore)
     gt_labels: np.ndarray      # (h, w) uint8 ground-truth labels (255 = ignore)
+    stamp_ns: int = 0
 
 
 @dataclass
@@ -93,32 +98,44 @@ def _votes_from(src: VoteView, dst: VoteView, rays: np.ndarray, depth: np.ndarra
     return idx[keep], lab[keep]
 
 
-def vote_labels(views: list[VoteView], i: int, rel_tol: float = 0.05, abs_tol_m: float = 0.1
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """Majority-vote labels of view i: ((h, w) uint8 labels, (h, w) int number of voting views)."""
-    src = views[i]
-    h, w = src.labels.shape
+def _vote(src: VoteView, voters: list[VoteView], own: np.ndarray | None, rel_tol: float, abs_tol_m: float
+          ) -> tuple[np.ndarray, np.ndarray]:
+    """Majority vote of `voters` on src's pixels: ((h, w) uint8 labels, (h, w) int voting views).
+
+    own: (h, w) src's own labels, a vote that wins ties and stays where no voter sees the pixel;
+    None (a held-out view): a pixel no voter sees gets IGNORE (wrong in every score)."""
+    h, w = src.gt_labels.shape
     rays = _rays(src.K, h, w)
-    own = src.labels.reshape(-1)
     counts = np.zeros((h * w, NUM_CLASSES), np.float64)
-    has_own = own != IGNORE
-    counts[np.nonzero(has_own)[0], own[has_own]] = 1.5        # itself: one vote, and it wins ties
-    n_views = has_own.astype(np.int64)
+    n_views = np.zeros(h * w, np.int64)
+    fallback = np.full(h * w, IGNORE, np.uint8)
+    if own is not None:
+        fallback = own.reshape(-1)
+        has_own = fallback != IGNORE
+        counts[np.nonzero(has_own)[0], fallback[has_own]] = 1.5    # itself: one vote, and it wins ties
+        n_views += has_own
     depth = src.depth_m.reshape(-1).astype(np.float64)
     probe = slice(None, None, PROBE_STRIDE)
     shared = []                                     # (probe pixels seen, j) of the candidate voters
-    for j, dst in enumerate(views):
-        if j == i or np.linalg.norm(dst.T_world_cam[:3, 3] - src.T_world_cam[:3, 3]) > MAX_BASELINE_M:
+    for j, dst in enumerate(voters):
+        if np.linalg.norm(dst.T_world_cam[:3, 3] - src.T_world_cam[:3, 3]) > MAX_BASELINE_M:
             continue
         n_seen = len(_votes_from(src, dst, rays[probe], depth[probe], rel_tol, abs_tol_m)[0])
         if n_seen:                     # none: another stretch of the route, or facing away
             shared.append((n_seen, j))
     for _, j in sorted(shared, key=lambda s: (-s[0], s[1]))[:MAX_VOTERS]:
-        idx, lab = _votes_from(src, views[j], rays, depth, rel_tol, abs_tol_m)
+        idx, lab = _votes_from(src, voters[j], rays, depth, rel_tol, abs_tol_m)
         counts += np.bincount(idx * NUM_CLASSES + lab, minlength=counts.size).reshape(counts.shape)
         n_views[idx] += 1
-    voted = np.where(counts.max(axis=1) > 0, counts.argmax(axis=1), own).astype(np.uint8)
+    voted = np.where(counts.max(axis=1) > 0, counts.argmax(axis=1), fallback).astype(np.uint8)
     return voted.reshape(h, w), n_views.reshape(h, w)
+
+
+def vote_labels(views: list[VoteView], i: int, rel_tol: float = 0.05, abs_tol_m: float = 0.1
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Majority-vote labels of training view i by the others and itself: ((h, w) uint8 labels,
+    (h, w) int number of voting views)."""
+    return _vote(views[i], views[:i] + views[i + 1:], views[i].labels, rel_tol, abs_tol_m)
 
 
 def score_vote(views: list[VoteView], rel_tol: float = 0.05, abs_tol_m: float = 0.1) -> VoteScore:
@@ -132,11 +149,45 @@ def score_vote(views: list[VoteView], rel_tol: float = 0.05, abs_tol_m: float = 
     return VoteScore(sup, vote, n_total / max(px, 1))
 
 
+@dataclass
+class HeldOutVoteScore:
+    vote: ConfusionMatrix      # the training keyframes' vote on the held-out pixels (unseen: wrong)
+    seen_vote: ConfusionMatrix # the vote on the pixels some training keyframe sees, alone
+    coverage: float            # share of the held-out pixels some training keyframe sees
+    seen_masks: dict[int, np.ndarray]   # by stamp: (h, w) bool pixels some training keyframe sees
+
+
+def score_held_out_vote(train: list[VoteView], held_out: list[VoteView], rel_tol: float = 0.05,
+                        abs_tol_m: float = 0.1) -> HeldOutVoteScore:
+    """The ceiling of the held-out views: each held-out pixel gets the majority of the training
+    keyframes' supervision labels where they see its surface (ground-truth depth and poses, as for
+    the training views), and no label where none does; the pixels no training keyframe sees hold
+    nothing a map learnt from these labels could know there (it can only extrapolate)."""
+    vote, seen_vote, masks = ConfusionMatrix(), ConfusionMatrix(), {}
+    for view in held_out:
+        voted, n = _vote(view, train, None, rel_tol, abs_tol_m)
+        vote.update(view.gt_labels, voted)
+        seen_vote.update(view.gt_labels[n > 0], voted[n > 0])
+        masks[view.stamp_ns] = n > 0
+    px = sum(m.size for m in masks.values())
+    return HeldOutVoteScore(vote, seen_vote, sum(int(m.sum()) for m in masks.values()) / max(px, 1), masks)
+
+
 def training_vote_views(run: Path, trav, label_size: tuple[int, int]) -> list[VoteView]:
     """The run's training keyframes with what the vote needs: supervision labels (the run's
     labels/train/<stamp>.png), ground-truth pose (gt_train.tum), depth and labels; keyframes
     missing any of them are left out. label_size: (w, h)."""
-    gt_path = run / "gt_train.tum"
+    return _vote_views(run, trav, "train", label_size, supervised=True)
+
+
+def held_out_vote_views(run: Path, trav, name: str, label_size: tuple[int, int]) -> list[VoteView]:
+    """A held-out traversal's keyframes (gt_<name>.tum) with ground-truth pose, depth and labels
+    (their supervision is not needed: `labels` holds IGNORE)."""
+    return _vote_views(run, trav, name, label_size, supervised=False)
+
+
+def _vote_views(run: Path, trav, name: str, label_size: tuple[int, int], supervised: bool) -> list[VoteView]:
+    gt_path = run / f"gt_{name}.tum"
     if not gt_path.is_file():
         return []
     stamps, T_world_robot = read_tum(gt_path)
@@ -145,13 +196,15 @@ def training_vote_views(run: Path, trav, label_size: tuple[int, int]) -> list[Vo
     views = []
     for stamp, T_wr in zip(stamps, T_world_robot):
         frame = by_stamp.get(int(stamp))
-        path = run / "labels" / "train" / f"{stamp_name(int(stamp))}.png"
-        if frame is None or not path.is_file():
+        path = run / "labels" / name / f"{stamp_name(int(stamp))}.png"
+        if frame is None or (supervised and not path.is_file()):
             continue
         depth, gt = frame.depth_gt_m, frame.labels_gt
         if depth is not None and gt is not None:
             # nearest sampling at the label pixels' centres: depths are never blended across edges
+            gt_small = resize_labels(gt, w, h)
+            labels = read_labels(path) if supervised else np.full_like(gt_small, IGNORE)
             views.append(VoteView(frame.camera.scaled(w, h).K, T_wr @ frame.camera.T_robot_cam,
-                                  resize_labels(depth, w, h), read_labels(path), resize_labels(gt, w, h)))
+                                  resize_labels(depth, w, h), labels, gt_small, int(stamp)))
         frame.release()
     return views

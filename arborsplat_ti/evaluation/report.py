@@ -264,6 +264,13 @@ def metrics_tables(m: dict) -> str:
     out += ["", "| class | IoU training views | IoU held-out |", "|---|---|---|"]
     tv, ho = m.get("iou_tv") or {}, m.get("iou_ho") or {}
     out += [f"| {c} | {format_metric(tv.get(c))} | {format_metric(ho.get(c))} |" for c in CLASS_NAMES]
+    out += ["", "| multi-view ceiling (mIoU; ground-truth depth and poses) | training | held-out |", "|---|---|---|",
+            f"| the supervision labels | {format_metric(m.get('miou_tv_supervision'))} | — |",
+            f"| their vote over the training keyframes that see each pixel | "
+            f"{format_metric(m.get('miou_tv_multiview_vote'))} | {format_metric(m.get('miou_ho_multiview_vote'))} |",
+            f"| share of held-out pixels a training keyframe sees | — | {format_metric(m.get('ho_multiview_coverage'))} |",
+            f"| on those pixels: the map / the vote | — | {format_metric(m.get('miou_ho_seen'))} / "
+            f"{format_metric(m.get('miou_ho_seen_vote'))} |"]
     out += ["", "| semantic point cloud | structural mIoU |", "|---|---|",
             f"| naive first-view transfer | {format_metric(m.get('cloud_struct_miou_naive'))} |",
             f"| fused (gates + voting) | {format_metric(m.get('cloud_struct_miou_fused'))} |",

@@ -16,7 +16,9 @@ re-scored without mapping again:
   ground-truth labels (`evaluation.cloud_scoring`), structural mIoU.
 - the multi-view vote ceiling of the training views (`evaluation.multiview`, runs with ground
   truth): the keyframes' supervision labels and their majority vote over the keyframes that see
-  each pixel (ground-truth depth and poses) against the ground-truth labels, pooled;
+  each pixel (ground-truth depth and poses) against the ground-truth labels, pooled; and the
+  held-out ceiling: the training keyframes' vote on the held-out keyframes' pixels (no label
+  where no training keyframe sees the surface), with the share they see;
 - LPIPS (AlexNet, `evaluation.perceptual`) beside PSNR/SSIM when its weights are on this machine;
   `lpips_status` says why it is missing otherwise.
 - the inventory (RUN/inventory/*.csv) against the sequence's ground_truth/*.csv over the trees,
@@ -57,7 +59,7 @@ from .frames import FrameGroup, FrameRecords, frame_group
 from .inventory import METRIC_KEYS as INVENTORY_KEYS
 from .inventory import score_inventory, seen_objects
 from .labels import PROTOCOL as LABEL_PROTOCOL
-from .multiview import score_vote, training_vote_views
+from .multiview import held_out_vote_views, score_held_out_vote, score_vote, training_vote_views
 from .perceptual import load_lpips
 from .report import SampleView, write_report
 from .semantic import ConfusionMatrix
@@ -114,8 +116,9 @@ def evaluate_run(run_dir, device: str = "cpu", sequence: Sequence | None = None)
     groups: dict[str, FrameGroup] = {}
     _training_view_metrics(info.get("train_views"), metrics, groups)
     mcfg = update(MapperConfig(), info["config"]["mapper"], "mapper.")    # the run's mapper config, as run
-    _multiview_metrics(run, seq, mcfg, metrics)
-    views = _map_metrics(run, seq, mcfg, int(info["config"].get("sample_views", 3)), device, metrics, groups)
+    ho_seen = _multiview_metrics(run, seq, mcfg, metrics)
+    views = _map_metrics(run, seq, mcfg, int(info["config"].get("sample_views", 3)), device, metrics, groups,
+                         ho_seen)
     cloud = _cloud_metrics(run, seq, info, metrics, groups)
     inventory_scores, inventory = inventory_metrics(run, seq)
     metrics.update(inventory_scores)
@@ -194,25 +197,37 @@ def _training_view_metrics(tv: dict | None, metrics: dict, groups: dict[str, Fra
     })
 
 
-def _multiview_metrics(run: Path, seq: Sequence, mcfg: MapperConfig, metrics: dict) -> None:
-    """miou_tv_supervision and miou_tv_multiview_vote (per class: iou_tv_*); null without ground
-    truth or labels."""
-    views = training_vote_views(run, seq.train, (mcfg.label_width, mcfg.label_height))
+def _multiview_metrics(run: Path, seq: Sequence, mcfg: MapperConfig, metrics: dict) -> dict[int, np.ndarray]:
+    """miou_tv_supervision and miou_tv_multiview_vote (per class: iou_tv_*), and the held-out
+    ceiling: miou_ho_multiview_vote (the training keyframes' vote on the held-out pixels, unseen
+    ones wrong), ho_multiview_coverage (the share of held-out pixels a training keyframe sees) and
+    miou_ho_seen_vote (the vote on those pixels alone); null without ground truth or labels.
+    Returns the seen pixels of each held-out keyframe by stamp ((h, w) bool; {} without)."""
+    size = (mcfg.label_width, mcfg.label_height)
+    views = training_vote_views(run, seq.train, size)
     score = score_vote(views) if views else None
-    for key, cm in (("supervision", None if score is None else score.supervision),
-                    ("multiview_vote", None if score is None else score.vote)):
+    held_out = [v for name, trav in seq.traversals.items() if name != "train"
+                for v in held_out_vote_views(run, trav, name, size)]
+    ho = score_held_out_vote(views, held_out) if views and held_out else None
+    for key, cm in (("tv_supervision", None if score is None else score.supervision),
+                    ("tv_multiview_vote", None if score is None else score.vote),
+                    ("ho_multiview_vote", None if ho is None else ho.vote),
+                    ("ho_seen_vote", None if ho is None else ho.seen_vote)):
         s = cm.summary() if cm is not None else {"miou": None, "iou": None}
-        metrics[f"miou_tv_{key}"], metrics[f"iou_tv_{key}"] = s["miou"], s["iou"]
+        metrics[f"miou_{key}"], metrics[f"iou_{key}"] = s["miou"], s["iou"]
     metrics["multiview_vote_views_per_pixel"] = None if score is None else round(score.mean_views, 3)
+    metrics["ho_multiview_coverage"] = None if ho is None else round(ho.coverage, 4)
+    return {} if ho is None else ho.seen_masks
 
 
 def _map_metrics(run: Path, seq: Sequence, mcfg: MapperConfig, sample_views: int, device: str, metrics: dict,
-                 groups: dict[str, FrameGroup]) -> list[SampleView]:
+                 groups: dict[str, FrameGroup], ho_seen: dict[int, np.ndarray]) -> list[SampleView]:
     """Held-out frames rendered from map.ply (the validation keyframes at their estimated poses,
     never optimised; their records go to groups["ho"]) and the report's `sample_views` training
-    views; returns the sample views."""
+    views; returns the sample views. ho_seen: the held-out pixels a training keyframe sees, by
+    stamp, where the map is also scored alone (miou_ho_seen)."""
     lpips, metrics["lpips_status"] = load_lpips(device)
-    cm_ho, psnr_val, ssim_val, lpips_val, views = ConfusionMatrix(), [], [], [], []
+    cm_ho, cm_ho_seen, psnr_val, ssim_val, lpips_val, views = ConfusionMatrix(), ConfusionMatrix(), [], [], [], []
     ho_frames, ho_confusions = [], []
     store = load_map(run / "map.ply", device=device, voxel_size_m=mcfg.voxel_size_m) \
         if (run / "map.ply").is_file() else None
@@ -243,6 +258,9 @@ def _map_metrics(run: Path, seq: Sequence, mcfg: MapperConfig, sample_views: int
                 if gt_small is not None and sem.labels is not None:
                     frame_cm.update(gt_small, sem.labels)
                     cm_ho.counts += frame_cm.counts
+                    seen = ho_seen.get(int(stamp))
+                    if seen is not None:
+                        cm_ho_seen.update(gt_small[seen], sem.labels[seen])
                 ho_frames.append(f"{name}/{int(stamp)}")
                 ho_confusions.append(frame_cm.counts)
             if k in picks:
@@ -260,6 +278,8 @@ def _map_metrics(run: Path, seq: Sequence, mcfg: MapperConfig, sample_views: int
         "miou_ho": s["miou"], "struct_miou_ho": s["miou_structural"], "tree_miou_ho": s["miou_tree"],
         "iou_ho": s["iou"],
     })
+    seen = cm_ho_seen.summary() if ho_seen else {"miou": None, "iou": None}
+    metrics["miou_ho_seen"], metrics["iou_ho_seen"] = seen["miou"], seen["iou"]
     return views
 
 

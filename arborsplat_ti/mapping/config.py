@@ -109,6 +109,9 @@ class MapperConfig:
     v_sem: float = -2.5                  # pinned semantic log-variance: weight 0.5 e^2.5 = 6.09
     v_photo_init: float = 0.0            # learnable photometric log-variance, from 0
     opacity_eps: float = 1e-3            # eq. 2: softmax(S / max(A, eps))
+    depth_weight: float = 0.0            # weight of L_d, the rendered depth against the stereo
+                                         # depth (beyond the paper; mapping/losses.depth_loss),
+                                         # added to eq. 4's sum; 0 = none
     sky_alpha: float = 0.1               # evaluation: rendered opacity below this -> sky (Sec. IV-B)
 
     # ---- Refinement (Sec. III-C) ---------------------------------------------------------------
@@ -242,6 +245,7 @@ VARIANTS: dict[str, dict] = {
     "confidence": {"label_confidence": True},                     # confidence without replay
     "replay-geometry": {"replay": True, "label_confidence": True, "replay_geometry": True},
     "replay-activate": {"replay": True, "label_confidence": True, "replay_activate": True},
+    "depth": {"depth_weight": 2.0},                               # L_d on the stereo depth (off in "full")
 }
 
 

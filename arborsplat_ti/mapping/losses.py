@@ -40,6 +40,21 @@ def photometric_loss(render: torch.Tensor, target: torch.Tensor, window: torch.T
     return (1.0 - ssim_weight) * l1 + ssim_weight * (1.0 - ssim(render, target, window))
 
 
+def depth_loss(D: torch.Tensor, A: torch.Tensor, observed_m: torch.Tensor) -> torch.Tensor:
+    """L_d = mean over pixels with an observed depth d > 0 of |D - A d| / d.
+
+    D: (H, W) composited depth sum of w z [m], A: (H, W) accumulated opacity, observed_m: (H, W)
+    stereo depth [m], 0 where none. D - A d = sum of w (z - d): each Gaussian's depth is pulled to
+    the observed surface in proportion to its weight in the pixel, without forcing the pixel
+    opaque (a canopy pixel may stay partly transparent); relative, so a far pixel's stereo error
+    (growing with the square of depth) does not dominate. Zero (with a graph) if no pixel has one."""
+    valid = observed_m > 0
+    if not bool(valid.any()):
+        return D.sum() * 0.0
+    d = observed_m[valid]
+    return ((D[valid] - A[valid] * d).abs() / d).mean()
+
+
 def normalized_logits(S: torch.Tensor, A: torch.Tensor, opacity_norm: bool = True,
                       eps: float = 1e-3) -> torch.Tensor:
     """Eq. 2's softmax argument: S / max(A, eps) (or S itself without opacity normalization).

@@ -34,7 +34,8 @@ from kernels.rasterize import rasterize
 from ..classes import IGNORE, SKY
 from .config import MapperConfig
 from .gaussians import GaussianStore, SwapStats
-from .losses import LossBalancer, gaussian_window, normalized_logits, photometric_loss, semantic_loss
+from .losses import (LossBalancer, depth_loss, gaussian_window, normalized_logits, photometric_loss,
+                     semantic_loss)
 from .refinement import DensifyStats, RefineStats, refine
 from .replay import KeyframeMemory, ReplayView, VisibleUnion
 from .seeding import seed_gaussians
@@ -276,6 +277,8 @@ class Mapper:
         if l_photo is None and l_sem is None:
             return {}
         total = self.balancer(l_photo, l_sem)
+        if geometry and cfg.depth_weight > 0 and view.depth_m is not None:
+            total = total + cfg.depth_weight * depth_loss(out.depth, out.alpha, view.depth_m)
         total.backward()
         if stats is not None:
             stats.accumulate(out.means2d_grad, out.visible, out.radii, view.width, view.height)

@@ -119,6 +119,8 @@ class KeyframeView:
     gt_labels: np.ndarray | None     # (h, w) uint8 ground-truth labels at the label size, if known
     visible: VisibleSpace | None = None  # what the keyframe sees (activation beyond the voxel rule)
     vetoed: np.ndarray | None = None     # (h, w) bool: the height prior replaced the segmenter's class
+    depth_m: torch.Tensor | None = None  # (H, W) float32 stereo depth at the render size [m], 0 where
+                                         # none (L_d's target; only with MapperConfig.depth_weight > 0)
 
     @property
     def cam_center(self) -> torch.Tensor:
@@ -222,6 +224,12 @@ def prepare_view(frame: CameraFrame, T_world_cam: np.ndarray, target: SemanticTa
     f32 = dict(dtype=torch.float32, device=device)
     viewmat = torch.as_tensor(invert(np.asarray(T_world_cam, np.float64)), **f32)
     K_label = torch.as_tensor(cam.scaled(cfg.label_width, cfg.label_height).K, **f32)
+    depth_target = None
+    if cfg.depth_weight > 0 and depth is not None:
+        target_m = min_pool_depth(depth, cfg.render_width, cfg.render_height, cfg.near_m, cfg.max_stereo_depth_m)
+        if sky is not None:
+            target_m[sky_mask(mono, cfg.render_width, cfg.render_height, 0.5)] = 0.0
+        depth_target = torch.from_numpy(target_m).to(device)
     visible = None
     if cfg.activate_visible and depth is not None:
         surface = min_pool_depth(depth, cfg.label_width, cfg.label_height, cfg.near_m, cfg.max_stereo_depth_m)
@@ -238,5 +246,5 @@ def prepare_view(frame: CameraFrame, T_world_cam: np.ndarray, target: SemanticTa
         posterior=posterior, points_world=torch.as_tensor(world, **f32),
         point_rgb=torch.as_tensor(rgb, **f32), point_pixel=np.stack([u, v], 1),
         point_depth=pts[:, 2].astype(np.float32), full_size=(W, H), gt_labels=gt, visible=visible,
-        vetoed=vetoed,
+        vetoed=vetoed, depth_m=depth_target,
     )
