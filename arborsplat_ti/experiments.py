@@ -49,6 +49,7 @@ PRESET_COLUMNS = (("ATE train [m]", "ate_train_m"), ("ATE val [m]", "ate_val_m")
                   ("cloud naive", "cloud_struct_miou_naive"), ("cloud fused", "cloud_struct_miou_fused"),
                   # the multi-view ceilings (evaluation.multiview)
                   ("TV supervision", "miou_tv_supervision"), ("TV vote", "miou_tv_multiview_vote"),
+                  ("TV in final map", "miou_tv_final"),
                   ("HO seen share", "ho_multiview_coverage"), ("HO on seen: map", "miou_ho_seen"),
                   ("HO on seen: vote", "miou_ho_seen_vote"))
 

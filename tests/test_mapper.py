@@ -526,6 +526,20 @@ def test_switches_change_what_they_claim(sequence):
                  + deep.depth_weight * depth_loss(out.depth, out.alpha, v_deep.depth_m))
     got = m.optimize_step(v_deep, DensifyStats.zeros(m.store.n_active, "cpu"))["total"]
     assert math.isclose(got, want, rel_tol=1e-5)
+    # L_sem moves the geometry (the paper), or with "sem-logits-only" the logits alone
+    for variant, moves in (("full", True), ("sem-logits-only", False)):
+        m = Mapper(apply_variant(base, variant))
+        assert m.cfg.single_pass == moves               # the logits-only semantic pass is a render of its own
+        m.store.activate(v_cor.points_world)
+        seed_gaussians(m.store, v_cor, m.cfg)
+        m.store.active["sem_logits"].data.normal_()
+        m.store.zero_grad()
+        _, sem = m.render(v_cor)
+        semantic_loss(sem.logits, sem.alpha, v_cor.labels).backward()
+        assert float(m.store.active["sem_logits"].grad.abs().max()) > 0
+        for name in ("means", "log_scales", "opacity_logits"):    # (seeds are isotropic: no rotation gradient)
+            g = m.store.active[name].grad
+            assert (g is not None and float(g.abs().max()) > 0) == moves, (variant, name)
     # a zero cap on sky: no sky candidate is densified
     capped = dataclasses.replace(base, class_caps={"sky": 0.0, "ground": 0.0})
     _, r = _map(sequence, capped, 2)

@@ -83,6 +83,8 @@ def test_metrics_present_and_sane(full_run):
     assert 0.2 < m["ho_multiview_coverage"] < 1.0
     assert 0.1 < m["miou_ho_seen_vote"] <= 1.0 and m["miou_ho_multiview_vote"] <= m["miou_ho_seen_vote"]
     assert 0.1 < m["miou_ho_seen"] <= 1.0
+    # every training keyframe rendered again from map.ply: what the final map kept of it
+    assert 0.1 < m["miou_tv_final"] <= 1.0 and set(m["iou_tv_final"]) == set(m["iou_tv"])
     assert 0 < m["max_active_gaussians"] <= m["n_gaussians"]
 
 

@@ -256,6 +256,7 @@ def metrics_tables(m: dict) -> str:
         ("SSIM", "ssim_train", "ssim_val"),
         ("LPIPS (AlexNet)", "lpips_train", "lpips_val"),
         ("mIoU (6 classes)", "miou_tv", "miou_ho"),
+        ("mIoU rendered from map.ply", "miou_tv_final", "miou_ho"),
         ("structural mIoU", "struct_miou_tv", "struct_miou_ho"),
         ("tree mIoU", "tree_miou_tv", "tree_miou_ho"),
     ]

@@ -11,6 +11,8 @@ re-scored without mapping again:
   (never optimised): PSNR/SSIM at the render size, labels = argmax of the rendered semantic
   channels with accumulated opacity < sky_alpha -> sky, one confusion matrix pooled over the
   traversal against the ground-truth labels (nearest-resampled to the label size), ignore excluded;
+- the training keyframes rendered from map.ply the same way (`miou_tv_final`): what the final map
+  kept of what each keyframe taught it (TV is taken right after the keyframe's own steps);
 - the semantic cloud, naive and fused: voxel centres projected into the keyframes of both
   traversals at their estimated camera poses (the map's frame), covered pixels scored against the
   ground-truth labels (`evaluation.cloud_scoring`), structural mIoU.
@@ -227,6 +229,7 @@ def _map_metrics(run: Path, seq: Sequence, mcfg: MapperConfig, sample_views: int
     views; returns the sample views. ho_seen: the held-out pixels a training keyframe sees, by
     stamp, where the map is also scored alone (miou_ho_seen)."""
     lpips, metrics["lpips_status"] = load_lpips(device)
+    cm_tv_final = ConfusionMatrix()
     cm_ho, cm_ho_seen, psnr_val, ssim_val, lpips_val, views = ConfusionMatrix(), ConfusionMatrix(), [], [], [], []
     ho_frames, ho_confusions = [], []
     store = load_map(run / "map.ply", device=device, voxel_size_m=mcfg.voxel_size_m) \
@@ -239,10 +242,14 @@ def _map_metrics(run: Path, seq: Sequence, mcfg: MapperConfig, sample_views: int
         held_out = name != "train"
         picks = _pick(len(est_stamps), sample_views)
         for k, (stamp, T_wr) in enumerate(zip(est_stamps, est_poses)):
-            if not held_out and k not in picks:
-                continue
             frame = by_stamp[int(stamp)]
             T_wc = T_wr @ frame.camera.T_robot_cam
+            if not held_out and k not in picks:     # a training keyframe: its labels in the final map
+                sem = _render(store, frame, T_wc, mcfg, lw, lh)
+                if frame.labels_gt is not None and sem.labels is not None:
+                    cm_tv_final.update(resize_labels(frame.labels_gt, lw, lh), sem.labels)
+                frame.release()
+                continue
             out = _render(store, frame, T_wc, mcfg, rw, rh)
             sem = out if (lw, lh) == (rw, rh) else _render(store, frame, T_wc, mcfg, lw, lh)
             mono = frame.mono_inv_depth
@@ -250,6 +257,8 @@ def _map_metrics(run: Path, seq: Sequence, mcfg: MapperConfig, sample_views: int
             color = torch.from_numpy(out.color).clamp(0, 1)
             gt = frame.labels_gt
             gt_small = None if gt is None else resize_labels(gt, lw, lh)
+            if not held_out and gt_small is not None and sem.labels is not None:
+                cm_tv_final.update(gt_small, sem.labels)
             if held_out:
                 psnr_val.append(psnr_db(color, target))
                 ssim_val.append(float(ssim(color, target, window)))
@@ -280,6 +289,8 @@ def _map_metrics(run: Path, seq: Sequence, mcfg: MapperConfig, sample_views: int
     })
     seen = cm_ho_seen.summary() if ho_seen else {"miou": None, "iou": None}
     metrics["miou_ho_seen"], metrics["iou_ho_seen"] = seen["miou"], seen["iou"]
+    final = cm_tv_final.summary() if cm_tv_final.counts.any() else {"miou": None, "iou": None}
+    metrics["miou_tv_final"], metrics["iou_tv_final"] = final["miou"], final["iou"]
     return views
 
 

@@ -153,6 +153,10 @@ class MapperConfig:
                                          # 0.5; before seeding, so only earlier views speak)
     confidence_veto_weight: float = 0.5  # weight of pixels whose class the height prior vetoed (its
                                          # label is the segmenter's second choice)
+    semantic_moves_geometry: bool = True # L_sem's gradient reaches means, scales, rotations and
+                                         # opacities (the paper); False: only the logits (Panoptic
+                                         # Lifting's stop-gradient), semantics rendered on a detached
+                                         # copy of the geometry (a second render per step)
     refine_steps: int = 0                # final pass: this many steps over all keyframes after the
                                          # training traversal (`--refine-steps N`; 0 = none)
 
@@ -224,7 +228,8 @@ class MapperConfig:
     @property
     def single_pass(self) -> bool:
         """Colour and semantics share one render (the render and label resolutions agree)."""
-        return (self.render_width, self.render_height) == (self.label_width, self.label_height)
+        return ((self.render_width, self.render_height) == (self.label_width, self.label_height)
+                and self.semantic_moves_geometry)
 
 
 # Table IV rows and Sec. IV-C class-budget runs, by the names tools/map.py accepts.
@@ -246,6 +251,7 @@ VARIANTS: dict[str, dict] = {
     "replay-geometry": {"replay": True, "label_confidence": True, "replay_geometry": True},
     "replay-activate": {"replay": True, "label_confidence": True, "replay_activate": True},
     "depth": {"depth_weight": 2.0},                               # L_d on the stereo depth (off in "full")
+    "sem-logits-only": {"semantic_moves_geometry": False},        # L_sem steps the logits alone
 }
 
 

@@ -250,6 +250,8 @@ class Mapper:
             return out, (out if logits is not None else None)
         out = rasterize(means, quats, scales, opac, colors, None, view.viewmat, view.K_render,
                         view.width, view.height, **common)
+        if not cfg.semantic_moves_geometry:     # L_sem reaches the logits only
+            means, quats, scales, opac = (t.detach() for t in (means, quats, scales, opac))
         sem = rasterize(means, quats, scales, opac, torch.zeros_like(colors), logits, view.viewmat,
                         view.K_label, view.label_width, view.label_height, **common)
         return out, sem
