@@ -20,7 +20,8 @@ from arborsplat_ti.evaluation.semantic import ConfusionMatrix
 from arborsplat_ti.config import RunConfig
 from arborsplat_ti.mapping import MapperConfig, Mapper, apply_variant, prepare_view
 from arborsplat_ti.mapping.gaussians import FIELDS, GaussianStore
-from arborsplat_ti.mapping.losses import LossBalancer, depth_loss, normalized_logits, photometric_loss, semantic_loss
+from arborsplat_ti.mapping.losses import (LossBalancer, depth_loss, normalized_logits, photometric_loss, semantic_loss,
+                                          sky_opacity_loss)
 from arborsplat_ti.mapping.map_io import load_checkpoint, read_map_ply
 from arborsplat_ti.mapping.refinement import DensifyStats, refine
 from arborsplat_ti.imaging import photometric_target
@@ -121,7 +122,7 @@ def test_a_spilled_block_a_keyframe_meets_is_read_once_and_stays_in_ram(tmp_path
     reads = []
     real_load = torch.load
     monkeypatch.setattr(torch, "load", lambda *a, **k: reads.append(1) or real_load(*a, **k))
-    everywhere = [("view", lambda lo, hi: np.ones(len(lo), bool))]
+    everywhere = [("view", lambda lo, hi, max_scale_m: np.ones(len(lo), bool))]
     for _ in range(3):                                               # three keyframes meet it, none take rows
         back, tested = dormant.take_returning(everywhere, lambda r, k, met: torch.zeros(len(r), dtype=torch.bool))
         assert back == [] and tested == 1
@@ -159,13 +160,14 @@ def test_a_keyframes_points_meet_the_blocks_of_the_cells_they_touch():
     hi = np.array([[39, 39, 2], [79, 39, 2], [79, 159, 2], [79, 159, 2], [42, 122, 9]])
     # cell (0, 0); (1, 0) untouched; (1, 3); a block over six cells, one touched (from an old
     # checkpoint); in cell (1, 3) but above the points' box
-    assert near(lo, hi).tolist() == [True, False, True, True, False]
+    assert near(lo, hi, np.zeros(len(lo))).tolist() == [True, False, True, True, False]
 
 
 def test_visible_space_activates_what_the_keyframe_sees():
     """A camera at the origin looking down +z at a wall 4 m away (left half) and sky (right half):
     Gaussians in front of the wall, within its noise margin, or against the sky are seen; those
-    behind the wall, outside the image, or where depth is unknown are not."""
+    behind the wall, outside the image, or where depth is unknown are not; one whose mean is
+    outside the image is seen where its footprint reaches in."""
     K = torch.tensor([[20.0, 0, 10], [0, 20.0, 5], [0, 0, 1]])
     surface = torch.zeros(10, 20)
     surface[:, :10] = 4.0                         # wall (left half)
@@ -182,7 +184,18 @@ def test_visible_space_activates_what_the_keyframe_sees():
         [-9.0, 0.0, 2.0],    # outside the image
         [0.0, 0.0, -1.0],    # behind the camera
     ])
-    assert space.contains(points).tolist() == [True, True, False, True, False, False, False, False]
+    point_like = torch.zeros(len(points))
+    assert space.contains(points, point_like).tolist() == [True, True, False, True, False, False, False, False]
+    # 5 cm in front of the lens, its mean 2 cm left of the image (x / z = -0.9 against -0.5 at the
+    # edge): a 16 cm Gaussian covers the whole view, a 5 mm one misses it
+    lens = torch.tensor([[-0.045, 0.0, 0.05]])
+    assert space.contains(lens, torch.tensor([0.5])).tolist() == [True]
+    assert space.contains(lens, torch.tensor([0.005])).tolist() == [False]
+    # 2 m behind the wall, its mean on the wall's last column: hidden, unless its footprint
+    # (0.5 m at 6 m: 1.7 px) spreads over the sky beside it
+    edge = torch.tensor([[-0.15, 0.0, 6.0]])
+    assert space.contains(edge, torch.tensor([0.0])).tolist() == [False]
+    assert space.contains(edge, torch.tensor([0.5])).tolist() == [True]
     # activation = voxel rule OR seen; the moves stay lossless (checked above for the voxel rule)
     store = GaussianStore(torch.device("cpu"), sh_degree=0, lrs=LRS, voxel_size_m=0.1)
     n = len(points)
@@ -205,13 +218,19 @@ def test_visible_space_activates_what_the_keyframe_sees():
     passed = box_seen(lo, hi)
     for k in range(300):
         inside = torch.from_numpy(rng.uniform(lo[k], hi[k], (200, 3))).float()
-        assert passed[k] or not space.contains(inside).any()
+        assert passed[k] or not space.contains(inside, torch.zeros(200)).any()
     assert 0 < passed.sum() < 300
+    # ... and widened by its rows' largest reach, for rows with a footprint
+    reach = rng.uniform(0.0, 1.0, 300)
+    passed = box_seen(lo - reach[:, None], hi + reach[:, None])
+    for k in range(300):
+        inside = torch.from_numpy(rng.uniform(lo[k], hi[k], (200, 3))).float()
+        assert passed[k] or not space.contains(inside, torch.full((200,), reach[k])).any()
     # blocks are 4 m ground cells of a deactivation; the one of the point outside the image (x =
     # -9 m, alone in its cell) is not tested, every block holding a seen point is
     store.activate(torch.zeros((0, 3)))                                # all dormant again
     blocks = store.dormant.blocks
-    holds_seen = [bool(space.contains(b.rows.fields["means"]).any()) for b in blocks]
+    holds_seen = [bool(space.contains(b.rows.fields["means"], b.rows.reach_m()).any()) for b in blocks]
     outside = [b.rows.ids.tolist() == [6] for b in blocks]
     tested = store.activate(torch.zeros((0, 3)), space).blocks_tested
     assert any(outside) and sum(holds_seen) <= tested <= len(blocks) - 1
@@ -330,6 +349,10 @@ def test_losses_match_their_definitions():
     A2 = torch.tensor([[0.5, 0.3], [1.0, 0.25]])
     assert math.isclose(float(depth_loss(D, A2, d)), (0.0 + 6.0 / 3.0 + 0.5 / 2.0) / 3, rel_tol=1e-6)
     assert float(depth_loss(D, A2, torch.zeros(2, 2))) == 0.0
+    # L_sky: the mean opacity over the sky pixels; none: zero
+    sky = torch.tensor([[True, False], [True, False]])
+    assert math.isclose(float(sky_opacity_loss(A2, sky)), (0.5 + 1.0) / 2, rel_tol=1e-6)
+    assert float(sky_opacity_loss(A2, torch.zeros(2, 2, dtype=torch.bool))) == 0.0
     # L_c = 0.8 L1 + 0.2 (1 - SSIM); SSIM of an image with itself is 1
     from arborsplat_ti.mapping.losses import gaussian_window, ssim
     img = torch.rand(20, 30, 3)
@@ -483,7 +506,7 @@ def test_semantic_logits_learn_only_from_l_sem_while_visible(sequence):
 
 
 def test_switches_change_what_they_claim(sequence):
-    base = MapperConfig(**{**TEST_CFG, "steps_per_keyframe": 3})
+    base = MapperConfig(**{**TEST_CFG, "steps_per_keyframe": 3, "sky_opacity_weight": 0.0})   # the paper's losses
     # Ours-NS: no segmentation targets, no logits rendered, no labels
     ns = apply_variant(base, "ns")
     m, r = _map(sequence, ns, 1)
@@ -525,6 +548,19 @@ def test_switches_change_what_they_claim(sequence):
                             semantic_loss(sem.logits, sem.alpha, v_deep.labels))
                  + deep.depth_weight * depth_loss(out.depth, out.alpha, v_deep.depth_m))
     got = m.optimize_step(v_deep, DensifyStats.zeros(m.store.n_active, "cpu"))["total"]
+    assert math.isclose(got, want, rel_tol=1e-5)
+    # the sky term: the view carries the depth model's sky at the render size, and the step adds L_sky
+    skyed = dataclasses.replace(base, sky_opacity_weight=1.0)
+    v_sky = next(_views(sequence, skyed, 1))
+    assert v_cor.sky is None and v_sky.sky.shape == (skyed.render_height, skyed.render_width)
+    assert 0.05 < float(v_sky.sky.float().mean()) < 0.9
+    m = Mapper(skyed)
+    m.store.activate(v_sky.points_world)
+    seed_gaussians(m.store, v_sky, m.cfg)
+    out, sem = m.render(v_sky)
+    want = float(m.balancer(photometric_loss(out.color, v_sky.image, m.window),
+                            semantic_loss(sem.logits, sem.alpha, v_sky.labels)) + sky_opacity_loss(out.alpha, v_sky.sky))
+    got = m.optimize_step(v_sky, DensifyStats.zeros(m.store.n_active, "cpu"))["total"]
     assert math.isclose(got, want, rel_tol=1e-5)
     # L_sem moves the geometry (the paper), or with "sem-logits-only" the logits alone
     for variant, moves in (("full", True), ("sem-logits-only", False)):
@@ -568,6 +604,17 @@ def test_schedules_fixed_and_until_next(sequence):
     r = m.process_keyframe(view, should_stop=lambda: time.perf_counter() >= t0 + 1.0)
     assert r.steps > 1 and time.perf_counter() - t0 >= 1.0
     assert Mapper(cfg).process_keyframe(view).steps == cfg.steps_per_keyframe
+    # refined before the last two steps: its Gaussians (clones included) take those two steps
+    late = dataclasses.replace(cfg, steps_after_refine=2)
+    m = Mapper(late)
+    steps_seen = []
+    real_step = m.optimize_step
+    m.optimize_step = lambda *a, **k: steps_seen.append(m.store.n_active) or real_step(*a, **k)
+    r = m.process_keyframe(view)
+    assert r.steps == cfg.steps_per_keyframe and r.refine.selected > 0
+    assert steps_seen[-2:] == [m.store.n_active] * 2 and steps_seen[-3] != m.store.n_active
+    with pytest.raises(ValueError, match="steps_after_refine"):
+        dataclasses.replace(cfg, steps_after_refine=cfg.steps_per_keyframe).validate()
 
 
 def _assert_same_rows(ra, rb):

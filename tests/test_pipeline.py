@@ -121,12 +121,12 @@ def test_evaluate_recomputes(full_run):
 def test_frame_records_reproduce_the_pooled_metrics(full_run, capsys):
     out, m = full_run
     rec = FrameRecords.load(out)
-    assert set(rec.groups) == {"tv", "ho", "cloud_naive", "cloud_fused", "cloud_naive_point", "cloud_fused_point"}
+    assert set(rec.groups) == {"tv", "ho", "tv_final", "cloud_naive", "cloud_fused", "cloud_naive_point", "cloud_fused_point"}
     assert len(rec.groups["tv"]) == m["n_keyframes_train"] and len(rec.groups["ho"]) == m["n_keyframes_val"]
     assert len(rec.groups["cloud_fused"]) == m["n_keyframes_train"] + m["n_keyframes_val"]
     six, four = 5.01e-7, 5.01e-5           # metrics.json rounds to 6 (IoU) and 4 (PSNR) decimals
     for key in ("miou_tv", "struct_miou_tv", "tree_miou_tv", "miou_ho", "struct_miou_ho", "tree_miou_ho",
-                "cloud_struct_miou_naive", "cloud_struct_miou_fused", "cloud_coverage_fused"):
+                "miou_tv_final", "cloud_struct_miou_naive", "cloud_struct_miou_fused", "cloud_coverage_fused"):
         assert metric_value(rec, key) == pytest.approx(m[key], abs=six), key
     for cls, iou in m["iou_ho"].items():
         if iou is not None:

@@ -7,6 +7,7 @@ kind of evaluated frame, its keys `GROUP.FIELD` (docs/architecture.md, "Per-fram
 
 - `tv`: the training keyframes, scored right after their last step (`evaluation.training_views`);
 - `ho`: the held-out (validation) keyframes rendered from map.ply;
+- `tv_final`: the training keyframes with ground truth rendered again from map.ply (labels only);
 - `cloud_naive`, `cloud_fused`, `cloud_naive_point`, `cloud_fused_point`: the reference frames
   (keyframes of both traversals with ground truth) at which the semantic clouds are scored
   (`evaluation.cloud_scoring`; `_point`: one pixel per voxel centre).
@@ -35,7 +36,8 @@ from ..data.formats import atomic_write_bytes
 from .semantic import iou_of_counts, miou_of_counts
 
 FRAMES_FILE = "frames.npz"
-GROUP_NAMES = {"tv": "training views", "ho": "held-out views", "cloud_naive": "naive cloud reference frames",
+GROUP_NAMES = {"tv": "training views", "ho": "held-out views", "tv_final": "training views rendered from map.ply",
+               "cloud_naive": "naive cloud reference frames",
                "cloud_fused": "fused cloud reference frames", "cloud_naive_point": "naive cloud (point) reference frames",
                "cloud_fused_point": "fused cloud (point) reference frames"}
 
@@ -156,6 +158,9 @@ def _metrics() -> dict[str, FrameMetric]:
             add(FrameMetric(f"{prefix}_{group}", group, "miou", classes=classes))
         for c, cls in enumerate(CLASS_NAMES):
             add(FrameMetric(f"iou_{group}.{cls}", group, "iou", classes=(c,)))
+    add(FrameMetric("miou_tv_final", "tv_final", "miou"))
+    for c, cls in enumerate(CLASS_NAMES):
+        add(FrameMetric(f"iou_tv_final.{cls}", "tv_final", "iou", classes=(c,)))
     for kind in ("naive", "fused", "naive_point", "fused_point"):
         group = f"cloud_{kind}"
         add(FrameMetric(f"cloud_struct_miou_{kind}", group, "miou", classes=STRUCTURAL_CLASSES))

@@ -229,9 +229,9 @@ def _map_metrics(run: Path, seq: Sequence, mcfg: MapperConfig, sample_views: int
     views; returns the sample views. ho_seen: the held-out pixels a training keyframe sees, by
     stamp, where the map is also scored alone (miou_ho_seen)."""
     lpips, metrics["lpips_status"] = load_lpips(device)
-    cm_tv_final = ConfusionMatrix()
-    cm_ho, cm_ho_seen, psnr_val, ssim_val, lpips_val, views = ConfusionMatrix(), ConfusionMatrix(), [], [], [], []
-    ho_frames, ho_confusions = [], []
+    cm_ho, cm_ho_seen, cm_tv_final = ConfusionMatrix(), ConfusionMatrix(), ConfusionMatrix()
+    psnr_val, ssim_val, lpips_val, views = [], [], [], []
+    ho_frames, ho_confusions, final_frames, final_confusions = [], [], [], []
     store = load_map(run / "map.ply", device=device, voxel_size_m=mcfg.voxel_size_m) \
         if (run / "map.ply").is_file() else None
     window = gaussian_window(mcfg.ssim_window, mcfg.ssim_sigma)
@@ -244,21 +244,21 @@ def _map_metrics(run: Path, seq: Sequence, mcfg: MapperConfig, sample_views: int
         for k, (stamp, T_wr) in enumerate(zip(est_stamps, est_poses)):
             frame = by_stamp[int(stamp)]
             T_wc = T_wr @ frame.camera.T_robot_cam
-            if not held_out and k not in picks:     # a training keyframe: its labels in the final map
-                sem = _render(store, frame, T_wc, mcfg, lw, lh)
-                if frame.labels_gt is not None and sem.labels is not None:
-                    cm_tv_final.update(resize_labels(frame.labels_gt, lw, lh), sem.labels)
+            gt = frame.labels_gt
+            gt_small = None if gt is None else resize_labels(gt, lw, lh)
+            colour_needed = held_out or k in picks      # other training keyframes: the labels alone
+            out = _render(store, frame, T_wc, mcfg, rw, rh) if colour_needed else None
+            sem = out if out is not None and (lw, lh) == (rw, rh) else _render(store, frame, T_wc, mcfg, lw, lh)
+            if not held_out and gt_small is not None and sem.labels is not None:
+                final_frames.append(f"{name}/{int(stamp)}")
+                final_confusions.append(ConfusionMatrix().update(gt_small, sem.labels).counts)
+                cm_tv_final.counts += final_confusions[-1]
+            if not colour_needed:
                 frame.release()
                 continue
-            out = _render(store, frame, T_wc, mcfg, rw, rh)
-            sem = out if (lw, lh) == (rw, rh) else _render(store, frame, T_wc, mcfg, lw, lh)
             mono = frame.mono_inv_depth
             target = torch.from_numpy(photometric_target(frame.rgb, None if mono is None else mono <= 0, rw, rh))
             color = torch.from_numpy(out.color).clamp(0, 1)
-            gt = frame.labels_gt
-            gt_small = None if gt is None else resize_labels(gt, lw, lh)
-            if not held_out and gt_small is not None and sem.labels is not None:
-                cm_tv_final.update(gt_small, sem.labels)
             if held_out:
                 psnr_val.append(psnr_db(color, target))
                 ssim_val.append(float(ssim(color, target, window)))
@@ -279,6 +279,8 @@ def _map_metrics(run: Path, seq: Sequence, mcfg: MapperConfig, sample_views: int
             frame.release()
     if ho_frames:
         groups["ho"] = frame_group(ho_frames, ho_confusions, psnr_db=psnr_val, ssim=ssim_val)
+    if final_frames:
+        groups["tv_final"] = frame_group(final_frames, final_confusions)
     s = cm_ho.summary()
     metrics.update({
         "psnr_val_db": round(float(np.mean(psnr_val)), 4) if psnr_val else None,
@@ -289,7 +291,7 @@ def _map_metrics(run: Path, seq: Sequence, mcfg: MapperConfig, sample_views: int
     })
     seen = cm_ho_seen.summary() if ho_seen else {"miou": None, "iou": None}
     metrics["miou_ho_seen"], metrics["iou_ho_seen"] = seen["miou"], seen["iou"]
-    final = cm_tv_final.summary() if cm_tv_final.counts.any() else {"miou": None, "iou": None}
+    final = cm_tv_final.summary() if final_frames else {"miou": None, "iou": None}
     metrics["miou_tv_final"], metrics["iou_tv_final"] = final["miou"], final["iou"]
     return views
 

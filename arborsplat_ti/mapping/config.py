@@ -112,6 +112,12 @@ class MapperConfig:
     depth_weight: float = 0.0            # weight of L_d, the rendered depth against the stereo
                                          # depth (beyond the paper; mapping/losses.depth_loss),
                                          # added to eq. 4's sum; 0 = none
+    sky_opacity_weight: float = 1.0      # weight of L_sky, the rendered opacity on the depth model's
+                                         # sky (beyond the paper; mapping/losses.sky_opacity_loss):
+                                         # the photometric target is black there, so a Gaussian over
+                                         # the sky can turn black instead of transparent and then
+                                         # hides what other views see behind it (the demo, 2 seeds:
+                                         # HO PSNR +0.11 dB, HO mIoU +0.018; README); 0 = none
     sky_alpha: float = 0.1               # evaluation: rendered opacity below this -> sky (Sec. IV-B)
 
     # ---- Refinement (Sec. III-C) ---------------------------------------------------------------
@@ -122,6 +128,11 @@ class MapperConfig:
     prune_min_opacity: float = 0.005     # transparent: opacity below this (INRIA 3DGS)
     prune_max_scale_m: float = 0.5       # oversized in the world: largest std dev above this
     prune_max_screen_frac: float = 0.25  # oversized on screen: radius above this share of the width
+    steps_after_refine: int = 0          # the keyframe's last steps come after its refinement, so its
+                                         # own view corrects the clones and splits (a clone doubles the
+                                         # opacity where it sits); 0 = the paper: refine after the last
+                                         # step, and the next keyframe corrects them from its pose.
+                                         # A keyframe given fewer steps (--realtime) refines at its end
     class_caps: dict[str, float] = field(default_factory=dict)    # kappa_c in [0, 1] by class name
     class_floors: dict[str, float] = field(default_factory=dict)  # phi_c >= 0 by class name
 
@@ -204,6 +215,8 @@ class MapperConfig:
         if self.budget < 0 or self.max_active <= 0 or self.steps_per_keyframe < 1:
             raise ValueError(f"mapper: budget must be >= 0 (got {self.budget}), max_active > 0 (got "
                              f"{self.max_active}) and steps_per_keyframe >= 1 (got {self.steps_per_keyframe})")
+        if not 0 <= self.steps_after_refine < self.steps_per_keyframe:
+            raise ValueError(f"mapper.steps_after_refine must be in [0, steps_per_keyframe), got {self.steps_after_refine}")
         if not (0 < self.replay_share_current <= 1 and self.replay_views >= 0 and self.replay_voxel_m > 0
                 and 0 <= self.replay_min_overlap <= 1 and 0 <= self.confidence_agreement <= 1
                 and 0 <= self.confidence_veto_weight <= 1 and 0 <= self.replay_min_alpha < 1
@@ -252,6 +265,7 @@ VARIANTS: dict[str, dict] = {
     "replay-activate": {"replay": True, "label_confidence": True, "replay_activate": True},
     "depth": {"depth_weight": 2.0},                               # L_d on the stereo depth (off in "full")
     "sem-logits-only": {"semantic_moves_geometry": False},        # L_sem steps the logits alone
+    "no-sky-opacity": {"sky_opacity_weight": 0.0},                # no L_sky (the paper's losses)
 }
 
 

@@ -43,10 +43,11 @@ from .rows import Rows
 
 BLOCK_M = 4.0        # ground-plane cell of a block [m]: a few per keyframe view, ~1000 on a 500 m route
 
-# (name, may_hold): may_hold(lo, hi) says for blocks whose means' voxel-index boxes are [lo, hi]
-# (B, 3) each (both ends inclusive) whether each can hold rows the keyframe takes back, (B,) bool;
+# (name, may_hold): may_hold(lo, hi, max_scale_m) says for blocks whose means' voxel-index boxes
+# are [lo, hi] (B, 3) each (both ends inclusive) and whose rows' largest std devs are max_scale_m
+# (B,) [m] whether each can hold rows the keyframe takes back, (B,) bool;
 # False must be certain. One call for all blocks: a long route has ten thousand
-Region = tuple[str, Callable[[np.ndarray, np.ndarray], np.ndarray]]
+Region = tuple[str, Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]]
 
 
 def cell_keys(cells):
@@ -142,7 +143,7 @@ class DormantSet:
         _, first = np.unique(cell_keys(cells), return_index=True)
         cells = cells[first]                                                              # (C, 2)
 
-        def near(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        def near(lo: np.ndarray, hi: np.ndarray, _max_scale_m: np.ndarray) -> np.ndarray:   # means only
             out = (hi >= v_lo).all(axis=1) & (lo <= v_hi).all(axis=1)
             c_lo, c_hi = np.floor_divide(lo[:, :2], cv), np.floor_divide(hi[:, :2], cv)
             one = out & (c_lo == c_hi).all(axis=1)
@@ -168,7 +169,8 @@ class DormantSet:
         returning, kept, tested = [], [], 0
         lo = np.array([b.lo for b in self.blocks]).reshape(-1, 3)
         hi = np.array([b.hi for b in self.blocks]).reshape(-1, 3)
-        held = [(name, may_hold(lo, hi)) for name, may_hold in regions]
+        max_scale_m = np.array([b.max_scale_m for b in self.blocks], np.float64)
+        held = [(name, may_hold(lo, hi, max_scale_m)) for name, may_hold in regions]
         for k, b in enumerate(self.blocks):
             met = {name for name, mask in held if mask[k]}
             if not met:

@@ -44,7 +44,7 @@ from kernels.voxel_hash import VoxelHashTable, voxel_indices, voxel_keys
 
 from ..classes import NUM_CLASSES
 from .dormant import DormantSet
-from .rows import Rows
+from .rows import SIGMA_REACH, Rows
 from .sh import num_rest
 
 if TYPE_CHECKING:
@@ -227,22 +227,24 @@ class GaussianStore:
         akeys = voxel_keys(rows.fields["means"], vs)
         keep = table.contains(akeys)
         if visible is not None:
-            keep |= visible.contains(rows.fields["means"])
+            keep |= visible.contains(rows.fields["means"], rows.reach_m())
         stats.kept = int(keep.sum())
         stats.deactivated = self.n_active - stats.kept
         # what a block must meet to hold returning rows: a cell the points touch (within their
-        # box), the view (frustum and depth: `VisibleSpace.box_test`)
+        # box), the view (frustum and depth: `VisibleSpace.box_test` on the means' box widened by
+        # the block's largest reach)
         regions = []
         if pts.shape[0]:
             regions.append(("points", self.dormant.near_voxels(voxel_indices(pts, vs).cpu().numpy())))
         if visible is not None:
             seen = visible.box_test()
-            regions.append(("view", lambda lo, hi: seen(lo * vs, (hi + 1) * vs)))
+            regions.append(("view", lambda lo, hi, max_scale_m: seen(lo * vs - SIGMA_REACH * max_scale_m[:, None],
+                                                                     (hi + 1) * vs + SIGMA_REACH * max_scale_m[:, None])))
 
         def returns(block_rows: Rows, block_keys: torch.Tensor, met: set[str]) -> torch.Tensor:
             back = table.contains(block_keys) if "points" in met else torch.zeros(len(block_keys), dtype=torch.bool)
             if "view" in met:
-                back |= visible.contains(block_rows.fields["means"]).cpu()
+                back |= visible.contains(block_rows.fields["means"], block_rows.reach_m()).cpu()
             return back
 
         returning, stats.blocks_tested = self.dormant.take_returning(regions, returns) if regions else ([], 0)

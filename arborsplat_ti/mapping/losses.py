@@ -40,6 +40,14 @@ def photometric_loss(render: torch.Tensor, target: torch.Tensor, window: torch.T
     return (1.0 - ssim_weight) * l1 + ssim_weight * (1.0 - ssim(render, target, window))
 
 
+def sky_opacity_loss(A: torch.Tensor, sky: torch.Tensor) -> torch.Tensor:
+    """L_sky = mean over the sky pixels of the accumulated opacity A (H, W); sky: (H, W) bool.
+    Zero (with a graph) if the view has no sky."""
+    if not bool(sky.any()):
+        return A.sum() * 0.0
+    return A[sky].mean()
+
+
 def depth_loss(D: torch.Tensor, A: torch.Tensor, observed_m: torch.Tensor) -> torch.Tensor:
     """L_d = mean over pixels with an observed depth d > 0 of |D - A d| / d.
 

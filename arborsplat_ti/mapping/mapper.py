@@ -35,7 +35,7 @@ from ..classes import IGNORE, SKY
 from .config import MapperConfig
 from .gaussians import GaussianStore, SwapStats
 from .losses import (LossBalancer, depth_loss, gaussian_window, normalized_logits, photometric_loss,
-                     semantic_loss)
+                     semantic_loss, sky_opacity_loss)
 from .refinement import DensifyStats, RefineStats, refine
 from .replay import KeyframeMemory, ReplayView, VisibleUnion
 from .seeding import seed_gaussians
@@ -119,7 +119,8 @@ class Mapper:
         t0 = time.perf_counter()
         peak, pairs = self.store.n_active, self.pairs_composited
         stats = DensifyStats.zeros(peak, self.device)
-        first, last, steps, replayed = None, None, 0, 0
+        first, last, steps, replayed, refined, t["refine"] = None, None, 0, 0, None, 0.0
+        refine_at = self.cfg.steps_per_keyframe - self.cfg.steps_after_refine
         while True:                                                   # 7. optimize until next / N steps
             if replays and self.replay_turn(steps):                   # a past keyframe, in turn
                 self.replay_step(replays[replayed % len(replays)])
@@ -128,15 +129,20 @@ class Mapper:
                 last = self.optimize_step(view, stats, confidence)
                 first = first or last
             steps += 1
+            if steps == refine_at and self.cfg.steps_after_refine:    # refine, the last steps to correct it
+                t_refine = time.perf_counter()
+                peak, refined, stats = max(peak, self.store.n_active), self.refine(view, stats), None
+                t["refine"] = time.perf_counter() - t_refine
             if (steps >= self.cfg.steps_per_keyframe) if should_stop is None else should_stop():
                 break
-        t["optimize"] = time.perf_counter() - t0
+        t["optimize"] = time.perf_counter() - t0 - t["refine"]
         t0 = time.perf_counter()
         psnr, labels, render = self.evaluate(view)                    # training view right after its last step
         t["evaluate"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        refined = self.refine(view, stats)                            # class-budgeted densification + pruning
-        t["refine"] = time.perf_counter() - t0
+        if refined is None:
+            t0 = time.perf_counter()
+            refined = self.refine(view, stats)                        # class-budgeted densification + pruning
+            t["refine"] = time.perf_counter() - t0
         if self.remembers:
             self.memory.add(view, confidence)                         # for the keyframes to come
         self.keyframes_done += 1
@@ -281,6 +287,8 @@ class Mapper:
         total = self.balancer(l_photo, l_sem)
         if geometry and cfg.depth_weight > 0 and view.depth_m is not None:
             total = total + cfg.depth_weight * depth_loss(out.depth, out.alpha, view.depth_m)
+        if geometry and cfg.sky_opacity_weight > 0 and view.sky is not None:
+            total = total + cfg.sky_opacity_weight * sky_opacity_loss(out.alpha, view.sky)
         total.backward()
         if stats is not None:
             stats.accumulate(out.means2d_grad, out.visible, out.radii, view.width, view.height)

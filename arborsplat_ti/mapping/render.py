@@ -25,9 +25,9 @@ from ..classes import SKY, colorize
 from ..data.formats import atomic_write_bytes
 from ..geometry import invert
 from .gaussians import FIELDS, GaussianStore
+from .rows import SIGMA_REACH
 from .sh import eval_colors
 
-SIGMA_REACH = 3.5   # std devs beyond which alpha < 1/255 for any opacity <= 1
 PIXEL_MARGIN = 2.0  # px, covers the 2D dilation
 
 

@@ -149,10 +149,10 @@ class VisibleUnion:
 
     spaces: list[VisibleSpace]
 
-    def contains(self, means: torch.Tensor) -> torch.Tensor:
-        seen = self.spaces[0].contains(means)
+    def contains(self, means: torch.Tensor, reach_m: torch.Tensor) -> torch.Tensor:
+        seen = self.spaces[0].contains(means, reach_m)
         for s in self.spaces[1:]:
-            seen |= s.contains(means)
+            seen |= s.contains(means, reach_m)
         return seen
 
     def box_test(self) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:

@@ -6,6 +6,8 @@ from dataclasses import dataclass
 
 import torch
 
+SIGMA_REACH = 3.5   # std devs beyond which alpha < 1/255 for any opacity <= 1: a Gaussian's footprint
+
 
 @dataclass
 class Rows:
@@ -18,6 +20,11 @@ class Rows:
 
     def __len__(self) -> int:
         return int(self.ids.shape[0])
+
+    def reach_m(self) -> torch.Tensor:
+        """(n,) [m] how far each Gaussian's footprint reaches from its mean (SIGMA_REACH x its
+        largest std dev)."""
+        return SIGMA_REACH * torch.exp(self.fields["log_scales"]).max(dim=1).values
 
     def select(self, index: torch.Tensor) -> "Rows":
         """Rows at a bool mask or an index tensor. A mask becomes indices once: a bool mask indexes

@@ -18,10 +18,11 @@ seeding.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from ..classes import IGNORE, SKY
 from ..data.reader import CameraFrame, backproject
@@ -33,9 +34,19 @@ from .config import MapperConfig
 
 @dataclass
 class VisibleSpace:
-    """What one keyframe sees, for activation: a point is seen when it projects into the image no
-    deeper than the surface observed at its pixel plus a margin (stereo noise), or anywhere up
-    to `far_m` in front of sky. Pixels without a depth value that are not sky see nothing."""
+    """What one keyframe sees, for activation: a Gaussian is seen when its footprint reaches the
+    image (the renderer's cull, `render.frustum_mask`) and its mean is no deeper than the surface
+    observed somewhere under its footprint plus a margin (stereo noise), anywhere up to `far_m`
+    where the footprint meets sky. Pixels without a depth value that are not sky see nothing.
+
+    The footprint is what the final map renders in this view, and only an active Gaussian can be
+    corrected by it: one a few centimetres in front of the lens with its mean just outside the
+    image covers the whole view (it is pruned as oversized on screen once active), and a crown's
+    edge Gaussian whose mean lies behind the canopy's surface spreads over the sky next to it.
+    Under the footprint is a square window about the pixel nearest the mean's projection: its
+    radius the footprint's (reach x fx / z) rounded down to 0 or a power of two and shrunk by the
+    distance the mean projects outside the image, so that it stays within the image of a box
+    widened by the reach (`box_test`)."""
 
     viewmat: torch.Tensor            # (4, 4) float32 world -> camera
     K: torch.Tensor                  # (3, 3) float32 intrinsics at the depth map's size
@@ -44,30 +55,65 @@ class VisibleSpace:
     far_m: float
     margin_m: float = 0.1            # at least this much behind the surface still counts as seen
     margin_rel: float = 0.05         # ... or this share of the surface depth, if larger
+    limit_levels: torch.Tensor = field(init=False, repr=False)   # (L, h, w), below
 
-    def contains(self, means: torch.Tensor) -> torch.Tensor:
-        """(N, 3) world points -> (N,) bool seen by the keyframe (on the points' device)."""
+    def __post_init__(self):
+        # the deepest seen depth (surface + margin) within a window of radius 0, 1, 2, 4, ... px
+        # about each pixel (-inf where the window holds no depth), until the radius passes a
+        # quarter of the image's larger side; each level a 3 x 3 max with dilation r of the one
+        # of radius r (radius 2 r)
+        s = self.surface_m
+        limit = torch.where(s > 0, s + torch.clamp_min(self.margin_rel * s, self.margin_m),
+                            torch.full_like(s, -torch.inf))
+        levels, r = [limit], 1
+        level = F.max_pool2d(limit[None, None], 3, stride=1, padding=1)[0, 0]
+        while True:
+            levels.append(level)
+            if 2 * r > max(s.shape) // 2:
+                break
+            level = F.max_pool2d(F.pad(level[None, None], (r, r, r, r), value=-torch.inf), 3, stride=1,
+                                 dilation=r)[0, 0]
+            r *= 2
+        self.limit_levels = torch.stack(levels)
+
+    def contains(self, means: torch.Tensor, reach_m: torch.Tensor) -> torch.Tensor:
+        """(N, 3) world means, (N,) footprint reach [m] (`Rows.reach_m`) -> (N,) bool seen by the
+        keyframe (on the means' device)."""
         vm = self.viewmat.to(means)
         pc = means @ vm[:3, :3].T + vm[:3, 3]
-        z = pc[:, 2]
+        x, y, z = pc.unbind(1)
         h, w = self.surface_m.shape
-        zs = torch.where(z > self.near_m, z, torch.ones_like(z))
-        u = torch.floor(pc[:, 0] / zs * float(self.K[0, 0]) + float(self.K[0, 2]))
-        v = torch.floor(pc[:, 1] / zs * float(self.K[1, 1]) + float(self.K[1, 2]))
-        ok = (z > self.near_m) & (z <= self.far_m) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        surface = torch.zeros_like(z)
-        surface[ok] = self.surface_m.to(means.device)[v[ok].long(), u[ok].long()]
-        limit = surface + torch.clamp_min(self.margin_rel * surface, self.margin_m)
-        return ok & (surface > 0) & (z <= limit)
+        fx, fy, cx, cy = float(self.K[0, 0]), float(self.K[1, 1]), float(self.K[0, 2]), float(self.K[1, 2])
+        ok = (z > self.near_m) & (z <= self.far_m)
+        # the four side planes through the camera centre and the image edges: the mean within
+        # reach_m of the inner side of each (signed distance (a - t z) / |(1, -t)| for a >= t z)
+        reach = reach_m.to(means)
+        for a, t in ((x, -cx / fx), (y, -cy / fy)):
+            ok &= (a - t * z) / (1 + t * t) ** 0.5 > -reach
+        for a, t in ((x, (w - cx) / fx), (y, (h - cy) / fy)):
+            ok &= (t * z - a) / (1 + t * t) ** 0.5 > -reach
+        zs = torch.where(ok, z, torch.ones_like(z))
+        u_f, v_f = x / zs * fx + cx, y / zs * fy + cy
+        u, v = torch.floor(u_f).clamp(0, w - 1), torch.floor(v_f).clamp(0, h - 1)   # the nearest image pixel
+        outside_px = torch.maximum((u_f - u - 0.5).abs(), (v_f - v - 0.5).abs()) - 0.5
+        radius_px = reach * fx / zs - torch.clamp_min(outside_px, 0.0)
+        level = torch.where(radius_px >= 1, torch.floor(torch.log2(radius_px.clamp_min(1.0))) + 1, torch.zeros_like(z))
+        level = level.clamp(max=len(self.limit_levels) - 1)
+        limit = torch.full_like(z, -torch.inf)
+        limit[ok] = self.limit_levels.to(means.device)[level[ok].long(), v[ok].long(), u[ok].long()]
+        return ok & (z <= limit)
 
     def box_test(self) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
         """seen(lo_m, hi_m) for (B, 3) world boxes [lo_m, hi_m] [m]: (B,) bool, False only where
-        `contains` rejects every point of the box. A point it accepts lies on the inner side of
-        six planes (near, far, the image's four sides through the camera centre), so a box with
-        all eight corners outside one of them holds none; and a box wholly in front of the camera
-        projects inside its corners' image rectangle and is no nearer than its nearest corner (z
-        is linear), so one deeper than the surface plus the margin at every pixel of that
-        rectangle is hidden. A millimetre and a pixel of slack cover the float32 of `contains`."""
+        `contains` rejects every mean in the box with a zero reach (widen a box by its rows'
+        largest reach for theirs: a mean within reach of a side plane's inner side puts the widened
+        box across it, and the pixel nearest its projection lies in the widened box's image
+        rectangle). A mean it accepts lies on the inner side of six planes (near, far, the image's
+        four sides through the camera centre), so a box with all eight corners outside one of them
+        holds none; and a box wholly in front of the camera projects inside its corners' image
+        rectangle and is no nearer than its nearest corner (z is linear), so one deeper than the
+        surface plus the margin at every pixel of that rectangle is hidden. A millimetre and a
+        pixel of slack cover the float32 of `contains`."""
         vm = self.viewmat.double().cpu().numpy()
         (fx, _, cx), (_, fy, cy) = self.K.double().cpu().numpy()[:2]
         surface = self.surface_m.double().cpu().numpy()
@@ -121,6 +167,8 @@ class KeyframeView:
     vetoed: np.ndarray | None = None     # (h, w) bool: the height prior replaced the segmenter's class
     depth_m: torch.Tensor | None = None  # (H, W) float32 stereo depth at the render size [m], 0 where
                                          # none (L_d's target; only with MapperConfig.depth_weight > 0)
+    sky: torch.Tensor | None = None      # (H, W) bool the depth model's sky at the render size (L_sky's
+                                         # pixels; only with MapperConfig.sky_opacity_weight > 0)
 
     @property
     def cam_center(self) -> torch.Tensor:
@@ -230,6 +278,9 @@ def prepare_view(frame: CameraFrame, T_world_cam: np.ndarray, target: SemanticTa
         if sky is not None:
             target_m[sky_mask(mono, cfg.render_width, cfg.render_height, 0.5)] = 0.0
         depth_target = torch.from_numpy(target_m).to(device)
+    sky_render = None
+    if cfg.sky_opacity_weight > 0 and sky is not None:
+        sky_render = torch.from_numpy(sky_mask(mono, cfg.render_width, cfg.render_height, 0.5)).to(device)
     visible = None
     if cfg.activate_visible and depth is not None:
         surface = min_pool_depth(depth, cfg.label_width, cfg.label_height, cfg.near_m, cfg.max_stereo_depth_m)
@@ -246,5 +297,5 @@ def prepare_view(frame: CameraFrame, T_world_cam: np.ndarray, target: SemanticTa
         posterior=posterior, points_world=torch.as_tensor(world, **f32),
         point_rgb=torch.as_tensor(rgb, **f32), point_pixel=np.stack([u, v], 1),
         point_depth=pts[:, 2].astype(np.float32), full_size=(W, H), gt_labels=gt, visible=visible,
-        vetoed=vetoed, depth_m=depth_target,
+        vetoed=vetoed, depth_m=depth_target, sky=sky_render,
     )
