@@ -116,8 +116,8 @@ class MapperConfig:
                                          # sky (beyond the paper; mapping/losses.sky_opacity_loss):
                                          # the photometric target is black there, so a Gaussian over
                                          # the sky can turn black instead of transparent and then
-                                         # hides what other views see behind it (the demo, 2 seeds:
-                                         # HO PSNR +0.11 dB, HO mIoU +0.018; README); 0 = none
+                                         # hides what other views see behind it (the demo, two seeds,
+                                         # footprint activation: HO PSNR 15.39 -> 15.87 dB; README); 0 = none
     sky_alpha: float = 0.1               # evaluation: rendered opacity below this -> sky (Sec. IV-B)
 
     # ---- Refinement (Sec. III-C) ---------------------------------------------------------------
