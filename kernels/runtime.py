@@ -6,6 +6,9 @@ initialise Taichi lazily to match the device of the tensors they receive.
 """
 from __future__ import annotations
 
+import contextlib
+import sys
+
 import taichi as ti
 
 _ARCH: str | None = None
@@ -23,10 +26,13 @@ def init_taichi(arch: str, device_memory_GB: float = 1.0, debug: bool = False) -
     if arch not in ("cpu", "cuda"):
         raise ValueError(f"Taichi arch must be 'cpu' or 'cuda', got {arch!r}")
     kwargs = dict(offline_cache=True, log_level=ti.WARN, debug=debug, default_fp=ti.f32)
-    if arch == "cuda":
-        ti.init(arch=ti.cuda, device_memory_GB=device_memory_GB, **kwargs)
-    else:
-        ti.init(arch=ti.cpu, **kwargs)
+    # ti.init prints "[Taichi] Starting on arch=..." to stdout whatever the log level: to stderr
+    # instead, so that a tool whose stdout is its result (tools/bench.py's JSON) stays parseable
+    with contextlib.redirect_stdout(sys.stderr):
+        if arch == "cuda":
+            ti.init(arch=ti.cuda, device_memory_GB=device_memory_GB, **kwargs)
+        else:
+            ti.init(arch=ti.cpu, **kwargs)
     _ARCH = arch
     return _ARCH
 
