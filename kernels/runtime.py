@@ -7,7 +7,7 @@ initialise Taichi lazily to match the device of the tensors they receive.
 from __future__ import annotations
 
 import contextlib
-import sys
+import os
 
 import taichi as ti
 
@@ -26,9 +26,10 @@ def init_taichi(arch: str, device_memory_GB: float = 1.0, debug: bool = False) -
     if arch not in ("cpu", "cuda"):
         raise ValueError(f"Taichi arch must be 'cpu' or 'cuda', got {arch!r}")
     kwargs = dict(offline_cache=True, log_level=ti.WARN, debug=debug, default_fp=ti.f32)
-    # ti.init prints "[Taichi] Starting on arch=..." to stdout whatever the log level: to stderr
-    # instead, so that a tool whose stdout is its result (tools/bench.py's JSON) stays parseable
-    with contextlib.redirect_stdout(sys.stderr):
+    # ti.init prints "[Taichi] Starting on arch=..." to stdout whatever the log level: dropped, so
+    # that a tool whose stdout is its result (tools/bench.py's JSON) stays parseable and a bad
+    # input's error stays one line on stderr (the arch is in run.json and every benchmark's JSON)
+    with open(os.devnull, "w") as devnull, contextlib.redirect_stdout(devnull):
         if arch == "cuda":
             ti.init(arch=ti.cuda, device_memory_GB=device_memory_GB, **kwargs)
         else:

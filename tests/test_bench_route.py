@@ -50,7 +50,7 @@ def test_a_benchmark_prints_only_its_json():
     res = subprocess.run([sys.executable, "-m", "arborsplat_ti.cli", "bench", "raster", "--help"],
                          capture_output=True, text=True, timeout=120)
     assert res.returncode == 0 and "[Taichi]" not in res.stdout + res.stderr
-    # ... nor does Taichi's start-up line ("Starting on arch=x64"), which goes to stderr
+    # ... nor does Taichi's start-up line ("Starting on arch=x64")
     start = "import arborsplat_ti.cli; from kernels.runtime import init_taichi; init_taichi('cpu'); print('{}')"
     res = subprocess.run([sys.executable, "-c", start], capture_output=True, text=True, timeout=120)
-    assert res.returncode == 0 and res.stdout == "{}\n" and "Starting on arch" in res.stderr
+    assert res.returncode == 0 and res.stdout == "{}\n" and "[Taichi]" not in res.stderr
