@@ -238,8 +238,11 @@ class GaussianStore:
             regions.append(("points", self.dormant.near_voxels(voxel_indices(pts, vs).cpu().numpy())))
         if visible is not None:
             seen = visible.box_test()
-            regions.append(("view", lambda lo, hi, max_scale_m: seen(lo * vs - SIGMA_REACH * max_scale_m[:, None],
-                                                                     (hi + 1) * vs + SIGMA_REACH * max_scale_m[:, None])))
+
+            def in_view(lo: np.ndarray, hi: np.ndarray, max_scale_m: np.ndarray) -> np.ndarray:
+                reach = SIGMA_REACH * max_scale_m[:, None]
+                return seen(lo * vs - reach, (hi + 1) * vs + reach)
+            regions.append(("view", in_view))
 
         def returns(block_rows: Rows, block_keys: torch.Tensor, met: set[str]) -> torch.Tensor:
             back = table.contains(block_keys) if "points" in met else torch.zeros(len(block_keys), dtype=torch.bool)

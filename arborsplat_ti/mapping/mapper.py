@@ -131,7 +131,7 @@ class Mapper:
             steps += 1
             if steps == refine_at and self.cfg.steps_after_refine:    # refine, the last steps to correct it
                 t_refine = time.perf_counter()
-                peak, refined, stats = max(peak, self.store.n_active), self.refine(view, stats), None
+                refined, stats = self.refine(view, stats), None
                 t["refine"] = time.perf_counter() - t_refine
             if (steps >= self.cfg.steps_per_keyframe) if should_stop is None else should_stop():
                 break

@@ -48,16 +48,23 @@ def frustum_mask(means: torch.Tensor, log_scales: torch.Tensor, viewmat: torch.T
     vm = viewmat.to(means)
     pc = means @ vm[:3, :3].T + vm[:3, 3]
     reach = SIGMA_REACH * torch.exp(log_scales).max(dim=1).values
+    return (pc[:, 2] > near) & (pc[:, 2] <= far) & within_side_planes(pc, reach, K, width, height, PIXEL_MARGIN)
+
+
+def within_side_planes(pc: torch.Tensor, reach_m: torch.Tensor, K: torch.Tensor, width: int, height: int,
+                       margin_px: float) -> torch.Tensor:
+    """(N,) bool: each camera-frame point pc (N, 3) lies within reach_m (N,) [m] of the inner side of
+    the four planes through the camera centre and the edges of the image widened by margin_px."""
     fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
-    keep = (pc[:, 2] > near) & (pc[:, 2] <= far)
-    # side planes through the camera centre: x/z in [xl, xr], y/z in [yt, yb] (widened image)
-    xl, xr = (-PIXEL_MARGIN - cx) / fx, (width + PIXEL_MARGIN - cx) / fx
-    yt, yb = (-PIXEL_MARGIN - cy) / fy, (height + PIXEL_MARGIN - cy) / fy
+    # x/z in [xl, xr], y/z in [yt, yb]
+    xl, xr = (-margin_px - cx) / fx, (width + margin_px - cx) / fx
+    yt, yb = (-margin_px - cy) / fy, (height + margin_px - cy) / fy
     x, y, z = pc.unbind(1)
+    keep = torch.ones_like(z, dtype=torch.bool)
     for a, t in ((x, xl), (y, yt)):                      # a >= t z, signed distance (a - t z) / |n|
-        keep &= (a - t * z) / (1 + t * t) ** 0.5 > -reach
+        keep &= (a - t * z) / (1 + t * t) ** 0.5 > -reach_m
     for a, t in ((x, xr), (y, yb)):                      # a <= t z
-        keep &= (t * z - a) / (1 + t * t) ** 0.5 > -reach
+        keep &= (t * z - a) / (1 + t * t) ** 0.5 > -reach_m
     return keep
 
 

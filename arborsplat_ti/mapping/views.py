@@ -30,6 +30,7 @@ from ..geometry import invert
 from ..imaging import min_pool_depth, photometric_target, resize_labels, sky_mask
 from ..types import SemanticTarget
 from .config import MapperConfig
+from .render import within_side_planes
 
 
 @dataclass
@@ -84,14 +85,8 @@ class VisibleSpace:
         x, y, z = pc.unbind(1)
         h, w = self.surface_m.shape
         fx, fy, cx, cy = float(self.K[0, 0]), float(self.K[1, 1]), float(self.K[0, 2]), float(self.K[1, 2])
-        ok = (z > self.near_m) & (z <= self.far_m)
-        # the four side planes through the camera centre and the image edges: the mean within
-        # reach_m of the inner side of each (signed distance (a - t z) / |(1, -t)| for a >= t z)
         reach = reach_m.to(means)
-        for a, t in ((x, -cx / fx), (y, -cy / fy)):
-            ok &= (a - t * z) / (1 + t * t) ** 0.5 > -reach
-        for a, t in ((x, (w - cx) / fx), (y, (h - cy) / fy)):
-            ok &= (t * z - a) / (1 + t * t) ** 0.5 > -reach
+        ok = (z > self.near_m) & (z <= self.far_m) & within_side_planes(pc, reach, self.K, w, h, 0.0)
         zs = torch.where(ok, z, torch.ones_like(z))
         u_f, v_f = x / zs * fx + cx, y / zs * fy + cy
         u, v = torch.floor(u_f).clamp(0, w - 1), torch.floor(v_f).clamp(0, h - 1)   # the nearest image pixel
@@ -272,15 +267,13 @@ def prepare_view(frame: CameraFrame, T_world_cam: np.ndarray, target: SemanticTa
     f32 = dict(dtype=torch.float32, device=device)
     viewmat = torch.as_tensor(invert(np.asarray(T_world_cam, np.float64)), **f32)
     K_label = torch.as_tensor(cam.scaled(cfg.label_width, cfg.label_height).K, **f32)
+    sky_render = None if sky is None else sky_mask(mono, cfg.render_width, cfg.render_height, 0.5)
     depth_target = None
     if cfg.depth_weight > 0 and depth is not None:
         target_m = min_pool_depth(depth, cfg.render_width, cfg.render_height, cfg.near_m, cfg.max_stereo_depth_m)
-        if sky is not None:
-            target_m[sky_mask(mono, cfg.render_width, cfg.render_height, 0.5)] = 0.0
+        if sky_render is not None:
+            target_m[sky_render] = 0.0
         depth_target = torch.from_numpy(target_m).to(device)
-    sky_render = None
-    if cfg.sky_opacity_weight > 0 and sky is not None:
-        sky_render = torch.from_numpy(sky_mask(mono, cfg.render_width, cfg.render_height, 0.5)).to(device)
     visible = None
     if cfg.activate_visible and depth is not None:
         surface = min_pool_depth(depth, cfg.label_width, cfg.label_height, cfg.near_m, cfg.max_stereo_depth_m)
@@ -297,5 +290,6 @@ def prepare_view(frame: CameraFrame, T_world_cam: np.ndarray, target: SemanticTa
         posterior=posterior, points_world=torch.as_tensor(world, **f32),
         point_rgb=torch.as_tensor(rgb, **f32), point_pixel=np.stack([u, v], 1),
         point_depth=pts[:, 2].astype(np.float32), full_size=(W, H), gt_labels=gt, visible=visible,
-        vetoed=vetoed, depth_m=depth_target, sky=sky_render,
+        vetoed=vetoed, depth_m=depth_target,
+        sky=torch.from_numpy(sky_render).to(device) if sky_render is not None and cfg.sky_opacity_weight > 0 else None,
     )
