@@ -764,3 +764,74 @@ def test_final_pass_steps_over_every_keyframe_once(sequence):
     assert mapper.store.adam_steps()["means"] == adam + 5
     assert mapper.final_pass()["steps"] == 0            # once
     assert Mapper(dataclasses.replace(cfg, refine_steps=0)).final_pass()["steps"] == 0
+
+
+def test_consolidation_fits_the_labels_of_all_keyframes_together_on_frozen_geometry(sequence):
+    cfg = MapperConfig(**{**TEST_CFG, "steps_per_keyframe": 6, "consolidate_epochs": 15})
+    mapper, _ = _map(sequence, cfg, 3)
+    assert len(mapper.memory) == 3 and mapper.memory.keyframes[0].image is None   # labels kept, not images
+    # two keyframes call everything they label trunk, the last one ground, and the last one's own
+    # steps wrote ground: consolidation moves every view toward the two-to-one majority (a
+    # Gaussian's share follows its pixels in each view, so the last view, nearest its surface,
+    # keeps the most ground)
+    for i, kf in enumerate(mapper.memory.keyframes):
+        kf.labels = np.where(kf.labels == 255, 255, 3 if i < 2 else GROUND).astype(np.uint8)
+    views = [mapper.memory.materialise(i, "cpu", cfg.render_width, cfg.render_height, cfg.near_m, cfg.far_m).view
+             for i in range(3)]
+    for _ in range(10):
+        mapper.optimize_step(views[2], None, geometry=False)
+
+    def trunk_shares():
+        shares = []
+        for v in views:
+            mapper.store.activate(v.points_world, v.visible)
+            _, sem = mapper.render(v)
+            shares.append(float((torch.argmax(sem.logits, -1)[(v.labels != 255) & (sem.alpha > 0.5)] == 3)
+                                .float().mean()))
+        return np.array(shares)
+
+    assert trunk_shares().max() < 0.05
+    before = _by_id(mapper.store.all_rows())
+    out = mapper.final_pass()
+    assert out["consolidation_steps"] == 15 * 3 and out["steps"] == 0
+    trunk = trunk_shares()
+    assert trunk.min() > 0.05 and trunk.mean() > 0.25 and trunk[0] > 0.25, trunk
+    after = _by_id(mapper.store.all_rows())
+    assert torch.equal(after.ids, before.ids)            # nothing seeded or pruned
+    for name in FIELDS:                                  # only the logits moved
+        assert torch.equal(after.fields[name], before.fields[name]) == (name != "sem_logits"), name
+    assert mapper.final_pass()["consolidation_steps"] == 0                     # once
+
+
+def test_consolidation_windows_cover_every_keyframe_half_overlapping(sequence):
+    cfg = MapperConfig(**{**TEST_CFG, "steps_per_keyframe": 2, "consolidate_epochs": 2, "consolidate_window": 4})
+    mapper, _ = _map(sequence, cfg, 5)
+    seen = []
+    mapper.optimize_step = lambda view, stats, confidence=None, geometry=True: seen.append((view.stamp_ns, geometry))
+    assert mapper.consolidate_labels() == 2 * (4 + 4)   # windows [0, 4) and [1, 5): the last ends at the last
+    stamps = [k.stamp_ns for k in mapper.memory.keyframes]
+    assert {s for s, _ in seen[:8]} == set(stamps[:4]) and {s for s, _ in seen[8:]} == set(stamps[1:])
+    assert not any(g for _, g in seen)
+    assert Mapper(dataclasses.replace(cfg, consolidate_epochs=0)).consolidate_labels() == 0
+
+
+def test_the_thin_ring_is_the_background_beside_thin_structures_and_weighs_its_cross_entropy(sequence):
+    from arborsplat_ti.mapping.mapper import thin_ring
+
+    labels = torch.full((7, 9), GROUND, dtype=torch.int64)
+    labels[:4] = 2                                       # canopy above ...
+    labels[0] = 0                                        # ... under a sky row
+    labels[1:6, 4] = 3                                   # a trunk one pixel wide
+    labels[6, 0] = 255
+    ring = thin_ring(labels)
+    expect = torch.zeros_like(ring)
+    expect[0:7, 3] = expect[0:7, 5] = True               # its two sides, down to the row below it
+    expect[0, 3:6] = False                               # sky is not background here
+    expect[6, 4] = True                                  # below its foot
+    assert torch.equal(ring, expect)
+    cfg = MapperConfig(**{**TEST_CFG, "thin_ring_weight": 0.25})
+    view = next(v for v in _views(sequence, cfg, 7) if thin_ring(v.labels).sum() > 20)   # one that sees a post
+    conf = Mapper(cfg).label_confidence(view)
+    ring = thin_ring(view.labels)
+    assert torch.all(conf[ring] == 0.25) and torch.all(conf[~ring] == 1.0)
+    assert Mapper(dataclasses.replace(cfg, thin_ring_weight=1.0)).label_confidence(view) is None

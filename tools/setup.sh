@@ -27,7 +27,7 @@ if ! .venv/bin/python -c "import torch" 2>/dev/null; then
 fi
 # perception: transformers for the SAM 3 / Depth Anything adapters, which tests/test_perception.py
 # runs with tiny random models; cluster: Ray, for the study test of tests/test_experiments.py.
-if ! .venv/bin/python -c "import arborsplat_ti, taichi, open3d, kiss_icp, pytest, transformers, ray" 2>/dev/null \
+if ! .venv/bin/python -c "import arborsplat_ti, taichi, open3d, kiss_icp, pytest, xdist, transformers, ray" 2>/dev/null \
    || [ pyproject.toml -nt .venv/.arborsplat-installed ]; then
     .venv/bin/pip install -q -e '.[test,perception,cluster]'
     touch .venv/.arborsplat-installed

@@ -16,7 +16,8 @@ Multi-view consistency (issue 15): a share of each keyframe's steps goes to past
 see the same place (`replay_*`, mapping/replay.py), by default on their semantic logits only; each
 pixel's cross-entropy is weighted by its label's confidence (`label_confidence`), in which the
 map's render before the keyframe is seeded votes; `refine_steps` adds a final pass over all
-keyframes after the traversal.
+keyframes after the traversal, and `consolidate_epochs` a label consolidation: the semantic logits
+alone fit to all keyframes' labels together on the final geometry.
 """
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ import torch
 
 from kernels.rasterize import rasterize
 
-from ..classes import IGNORE, SKY
+from ..classes import CANOPY, FRUIT, GROUND, IGNORE, SKY, TRELLIS, TRUNK
 from .config import MapperConfig
 from .gaussians import GaussianStore, SwapStats
 from .losses import (LossBalancer, depth_loss, gaussian_window, normalized_logits, photometric_loss,
@@ -77,6 +78,16 @@ def store_lrs(cfg: MapperConfig) -> dict[str, float]:
 def psnr_db(render: torch.Tensor, target: torch.Tensor) -> float:
     mse = float(((render.clamp(0, 1) - target) ** 2).mean())
     return 10.0 * math.log10(1.0 / max(mse, 1e-12))
+
+
+def thin_ring(labels: torch.Tensor) -> torch.Tensor:
+    """(h, w) bool: ground and canopy pixels with a trunk, trellis or fruit pixel among their 8
+    neighbours. A thin structure's label is narrower than its depth: the label grid's majority
+    vote gives its edge pixels to the background while the stereo depth there (a minimum over
+    the footprint) is the structure's, so the Gaussians on its edge are supervised as ground."""
+    thin = ((labels == TRUNK) | (labels == TRELLIS) | (labels == FRUIT)).to(torch.float32)
+    near = torch.nn.functional.max_pool2d(thin[None, None], 3, stride=1, padding=1)[0, 0] > 0
+    return near & ((labels == GROUND) | (labels == CANOPY))
 
 
 class Mapper:
@@ -152,22 +163,54 @@ class Mapper:
                               self.pairs_composited - pairs)
 
     def final_pass(self) -> dict[str, float]:
-        """The optional pass over all keyframes after the traversal (`refine_steps` steps, as the
-        GS-SLAM systems report separately): keyframe by keyframe in mapping order, each gets its
-        share of the steps with what it sees active, L_c + L_sem on every field. Returns its
-        steps and seconds."""
-        n, k = self.cfg.refine_steps, len(self.memory)
-        t0 = time.perf_counter()
-        if n == 0 or k == 0 or self.final_pass_done:        # once (a resumed run may end twice)
-            return {"steps": 0, "seconds": 0.0}
+        """The optional passes over all keyframes after the traversal, once: `refine_steps` steps
+        of L_c + L_sem on every field (as the GS-SLAM systems report separately; keyframe by
+        keyframe in mapping order, each its share with what it sees active), then
+        `consolidate_epochs` rounds of label consolidation (`consolidate_labels`). Returns the
+        steps and seconds of each."""
+        if self.final_pass_done:                            # once (a resumed run may end twice)
+            return {"steps": 0, "seconds": 0.0, "consolidation_steps": 0, "consolidation_seconds": 0.0}
         self.final_pass_done = True
-        cfg = self.cfg
-        for i in range(k):
+        n, k, cfg = self.cfg.refine_steps, len(self.memory), self.cfg
+        t0 = time.perf_counter()
+        for i in range(k if n else 0):
             replay = self.memory.materialise(i, self.device, cfg.render_width, cfg.render_height, cfg.near_m, cfg.far_m)
             self.store.activate(replay.view.points_world, replay.view.visible)
             for _ in range(n // k + (i < n % k)):
                 self.optimize_step(replay.view, None, replay.confidence)
-        return {"steps": n, "seconds": time.perf_counter() - t0}
+        t1 = time.perf_counter()
+        consolidated = self.consolidate_labels()
+        return {"steps": n if k else 0, "seconds": t1 - t0, "consolidation_steps": consolidated,
+                "consolidation_seconds": time.perf_counter() - t1}
+
+    def consolidate_labels(self) -> int:
+        """Label consolidation: the semantic logits alone are fit to all keyframes' labels at
+        once, geometry and colour frozen, so a Gaussian's class is what the views that see it
+        say together instead of what the last of them said. With the geometry fixed, a pixel's
+        normalised logits S / A are a fixed convex combination of its Gaussians' logits, so
+        this is a convex problem (cross-entropy of a linear map) that round-robin Adam steps
+        solve. Keyframes go in windows of `consolidate_window` consecutive ones, half
+        overlapping, each window's visible space activated at once (the active set stays a few
+        keyframes' on a long route); `consolidate_epochs` rounds per window, its keyframes in
+        random order each round. Returns the steps taken."""
+        k, w, cfg = len(self.memory), self.cfg.consolidate_window, self.cfg
+        if cfg.consolidate_epochs == 0 or k == 0 or not cfg.learns_semantics:
+            return 0
+        starts = list(range(0, max(k - w, 0) + 1, w // 2))
+        if starts[-1] + w < k:                              # the last window ends at the last keyframe
+            starts.append(k - w)
+        steps = 0
+        for s in starts:
+            window = [self.memory.materialise(i, self.device, cfg.render_width, cfg.render_height, cfg.near_m,
+                                              cfg.far_m) for i in range(s, min(s + w, k))]
+            spaces = [r.view.visible for r in window if r.view.visible is not None]
+            self.store.activate(window[0].view.points_world,
+                                spaces[0] if len(spaces) == 1 else VisibleUnion(spaces) if spaces else None)
+            for _ in range(cfg.consolidate_epochs):
+                for j in torch.randperm(len(window), generator=self.generator).tolist():
+                    self.optimize_step(window[j].view, None, window[j].confidence, geometry=False)
+                    steps += 1
+        return steps
 
     # ------------------------------------------------------------------------------------------
     # Multi-view consistency: replay and label confidence
@@ -180,7 +223,7 @@ class Mapper:
     @property
     def remembers(self) -> bool:
         """Keyframes are kept for later: for replay or for the final pass."""
-        return self.replays or self.cfg.refine_steps > 0
+        return self.replays or self.cfg.refine_steps > 0 or self.cfg.consolidate_epochs > 0
 
     def replay_set(self, view: KeyframeView) -> list[ReplayView]:
         """The past keyframes replayed with this one, on the device (see mapping/replay.py)."""
@@ -212,17 +255,23 @@ class Mapper:
 
     @torch.no_grad()
     def label_confidence(self, view: KeyframeView) -> torch.Tensor | None:
-        """(h, w) float32 weight of each pixel's cross-entropy, or None (`label_confidence` off):
-        the target posterior's peak (the segmenter's relative score after the height prior's
-        vetoes; 1 on sky), times `confidence_veto_weight` where the prior replaced the segmenter's
-        class, times the map's agreement where the Gaussians of earlier keyframes cover the pixel
-        (rendered opacity >= 0.5): 1 - s + s p(label) / max_c p(c) of their rendered class
-        probabilities, s = `confidence_agreement`."""
+        """(h, w) float32 weight of each pixel's cross-entropy, or None (all 1): `thin_ring_weight`
+        on ground and canopy pixels beside a trunk, trellis or fruit pixel (`thin_ring`), and with
+        `label_confidence` the target posterior's peak (the segmenter's relative score after the
+        height prior's vetoes; 1 on sky), times `confidence_veto_weight` where the prior replaced
+        the segmenter's class, times the map's agreement where the Gaussians of earlier keyframes
+        cover the pixel (rendered opacity >= 0.5): 1 - s + s p(label) / max_c p(c) of their
+        rendered class probabilities, s = `confidence_agreement`."""
         cfg = self.cfg
-        if not cfg.label_confidence or view.labels is None or not cfg.learns_semantics:
+        if (view.labels is None or not cfg.learns_semantics
+                or (not cfg.label_confidence and cfg.thin_ring_weight == 1.0)):
             return None
         h, w = view.labels.shape
         conf = torch.ones((h, w), device=self.device)
+        if cfg.thin_ring_weight != 1.0:
+            conf[thin_ring(view.labels)] = cfg.thin_ring_weight
+        if not cfg.label_confidence:
+            return conf
         if view.posterior is not None:
             peak = torch.from_numpy(view.posterior).to(self.device).max(dim=0).values
             conf = torch.where(peak > 0, peak, conf)
