@@ -815,23 +815,3 @@ def test_consolidation_windows_cover_every_keyframe_half_overlapping(sequence):
     assert Mapper(dataclasses.replace(cfg, consolidate_epochs=0)).consolidate_labels() == 0
 
 
-def test_the_thin_ring_is_the_background_beside_thin_structures_and_weighs_its_cross_entropy(sequence):
-    from arborsplat_ti.mapping.mapper import thin_ring
-
-    labels = torch.full((7, 9), GROUND, dtype=torch.int64)
-    labels[:4] = 2                                       # canopy above ...
-    labels[0] = 0                                        # ... under a sky row
-    labels[1:6, 4] = 3                                   # a trunk one pixel wide
-    labels[6, 0] = 255
-    ring = thin_ring(labels)
-    expect = torch.zeros_like(ring)
-    expect[0:7, 3] = expect[0:7, 5] = True               # its two sides, down to the row below it
-    expect[0, 3:6] = False                               # sky is not background here
-    expect[6, 4] = True                                  # below its foot
-    assert torch.equal(ring, expect)
-    cfg = MapperConfig(**{**TEST_CFG, "thin_ring_weight": 0.25})
-    view = next(v for v in _views(sequence, cfg, 7) if thin_ring(v.labels).sum() > 20)   # one that sees a post
-    conf = Mapper(cfg).label_confidence(view)
-    ring = thin_ring(view.labels)
-    assert torch.all(conf[ring] == 0.25) and torch.all(conf[~ring] == 1.0)
-    assert Mapper(dataclasses.replace(cfg, thin_ring_weight=1.0)).label_confidence(view) is None

@@ -159,8 +159,6 @@ class MapperConfig:
                                          # active set covers it (rendered opacity at least this):
                                          # elsewhere its surface is dormant and not in the render
     label_confidence: bool = False       # weight each pixel's cross-entropy by its label's confidence
-    thin_ring_weight: float = 1.0        # cross-entropy weight of ground and canopy pixels beside a
-                                         # trunk, trellis or fruit pixel (mapper.thin_ring; 1 = plain)
     confidence_agreement: float = 0.8    # strength of the map's vote: weight x (1 - s + s p(label) /
                                          # max p) where the map so far covers the pixel (opacity >=
                                          # 0.5; before seeding, so only earlier views speak)
@@ -227,10 +225,10 @@ class MapperConfig:
             raise ValueError(f"mapper.steps_after_refine must be in [0, steps_per_keyframe), got {self.steps_after_refine}")
         if not (0 < self.replay_share_current <= 1 and self.replay_views >= 0 and self.replay_voxel_m > 0
                 and 0 <= self.replay_min_overlap <= 1 and 0 <= self.confidence_agreement <= 1
-                and 0 <= self.confidence_veto_weight <= 1 and 0 <= self.thin_ring_weight <= 1 and 0 <= self.replay_min_alpha < 1
+                and 0 <= self.confidence_veto_weight <= 1 and 0 <= self.replay_min_alpha < 1
                 and self.refine_steps >= 0 and self.consolidate_epochs >= 0 and self.consolidate_window >= 2):
             raise ValueError("mapper: replay_share_current must be in (0, 1], replay_views >= 0, replay_voxel_m > 0, "
-                             "replay_min_overlap, confidence_agreement, confidence_veto_weight and thin_ring_weight in [0, 1], "
+                             "replay_min_overlap, confidence_agreement and confidence_veto_weight in [0, 1], "
                              "replay_min_alpha in [0, 1), refine_steps >= 0, consolidate_epochs >= 0, "
                              "consolidate_window >= 2")
         for c, k in self.class_ids(self.class_caps, "class_caps").items():
@@ -275,6 +273,7 @@ VARIANTS: dict[str, dict] = {
     "depth": {"depth_weight": 2.0},                               # L_d on the stereo depth (off in "full")
     "sem-logits-only": {"semantic_moves_geometry": False},        # L_sem steps the logits alone
     "no-sky-opacity": {"sky_opacity_weight": 0.0},                # no L_sky (the paper's losses)
+    "consolidate": {"consolidate_epochs": 5},                     # label consolidation after the traversal
 }
 
 

@@ -32,7 +32,7 @@ import torch
 
 from kernels.rasterize import rasterize
 
-from ..classes import CANOPY, FRUIT, GROUND, IGNORE, SKY, TRELLIS, TRUNK
+from ..classes import IGNORE, SKY
 from .config import MapperConfig
 from .gaussians import GaussianStore, SwapStats
 from .losses import (LossBalancer, depth_loss, gaussian_window, normalized_logits, photometric_loss,
@@ -78,16 +78,6 @@ def store_lrs(cfg: MapperConfig) -> dict[str, float]:
 def psnr_db(render: torch.Tensor, target: torch.Tensor) -> float:
     mse = float(((render.clamp(0, 1) - target) ** 2).mean())
     return 10.0 * math.log10(1.0 / max(mse, 1e-12))
-
-
-def thin_ring(labels: torch.Tensor) -> torch.Tensor:
-    """(h, w) bool: ground and canopy pixels with a trunk, trellis or fruit pixel among their 8
-    neighbours. A thin structure's label is narrower than its depth: the label grid's majority
-    vote gives its edge pixels to the background while the stereo depth there (a minimum over
-    the footprint) is the structure's, so the Gaussians on its edge are supervised as ground."""
-    thin = ((labels == TRUNK) | (labels == TRELLIS) | (labels == FRUIT)).to(torch.float32)
-    near = torch.nn.functional.max_pool2d(thin[None, None], 3, stride=1, padding=1)[0, 0] > 0
-    return near & ((labels == GROUND) | (labels == CANOPY))
 
 
 class Mapper:
@@ -203,9 +193,7 @@ class Mapper:
         for s in starts:
             window = [self.memory.materialise(i, self.device, cfg.render_width, cfg.render_height, cfg.near_m,
                                               cfg.far_m) for i in range(s, min(s + w, k))]
-            spaces = [r.view.visible for r in window if r.view.visible is not None]
-            self.store.activate(window[0].view.points_world,
-                                spaces[0] if len(spaces) == 1 else VisibleUnion(spaces) if spaces else None)
+            self.store.activate(window[0].view.points_world, VisibleUnion.of([r.view.visible for r in window]))
             for _ in range(cfg.consolidate_epochs):
                 for j in torch.randperm(len(window), generator=self.generator).tolist():
                     self.optimize_step(window[j].view, None, window[j].confidence, geometry=False)
@@ -236,9 +224,7 @@ class Mapper:
     def visible_space(self, view: KeyframeView, replays: list[ReplayView]):
         """What activation keeps besides the voxel rule: the keyframe's visible space, and with
         `replay_activate` the replayed keyframes' too."""
-        spaces = [s for s in [view.visible] + [r.view.visible for r in replays if self.cfg.replay_activate]
-                  if s is not None]
-        return None if not spaces else spaces[0] if len(spaces) == 1 else VisibleUnion(spaces)
+        return VisibleUnion.of([view.visible] + [r.view.visible for r in replays if self.cfg.replay_activate])
 
     def replay_turn(self, step: int) -> bool:
         """Whether step `step` goes to a replayed keyframe: 1 - replay_share_current of the steps,
@@ -255,23 +241,17 @@ class Mapper:
 
     @torch.no_grad()
     def label_confidence(self, view: KeyframeView) -> torch.Tensor | None:
-        """(h, w) float32 weight of each pixel's cross-entropy, or None (all 1): `thin_ring_weight`
-        on ground and canopy pixels beside a trunk, trellis or fruit pixel (`thin_ring`), and with
-        `label_confidence` the target posterior's peak (the segmenter's relative score after the
-        height prior's vetoes; 1 on sky), times `confidence_veto_weight` where the prior replaced
-        the segmenter's class, times the map's agreement where the Gaussians of earlier keyframes
-        cover the pixel (rendered opacity >= 0.5): 1 - s + s p(label) / max_c p(c) of their
-        rendered class probabilities, s = `confidence_agreement`."""
+        """(h, w) float32 weight of each pixel's cross-entropy, or None (`label_confidence` off):
+        the target posterior's peak (the segmenter's relative score after the height prior's
+        vetoes; 1 on sky), times `confidence_veto_weight` where the prior replaced the segmenter's
+        class, times the map's agreement where the Gaussians of earlier keyframes cover the pixel
+        (rendered opacity >= 0.5): 1 - s + s p(label) / max_c p(c) of their rendered class
+        probabilities, s = `confidence_agreement`."""
         cfg = self.cfg
-        if (view.labels is None or not cfg.learns_semantics
-                or (not cfg.label_confidence and cfg.thin_ring_weight == 1.0)):
+        if not cfg.label_confidence or view.labels is None or not cfg.learns_semantics:
             return None
         h, w = view.labels.shape
         conf = torch.ones((h, w), device=self.device)
-        if cfg.thin_ring_weight != 1.0:
-            conf[thin_ring(view.labels)] = cfg.thin_ring_weight
-        if not cfg.label_confidence:
-            return conf
         if view.posterior is not None:
             peak = torch.from_numpy(view.posterior).to(self.device).max(dim=0).values
             conf = torch.where(peak > 0, peak, conf)

@@ -149,6 +149,13 @@ class VisibleUnion:
 
     spaces: list[VisibleSpace]
 
+    @staticmethod
+    def of(spaces: list[VisibleSpace | None]) -> "VisibleSpace | VisibleUnion | None":
+        """What the given views see together: None if none has a visible space, the one space
+        itself if only one has."""
+        known = [s for s in spaces if s is not None]
+        return None if not known else known[0] if len(known) == 1 else VisibleUnion(known)
+
     def contains(self, means: torch.Tensor, reach_m: torch.Tensor) -> torch.Tensor:
         seen = self.spaces[0].contains(means, reach_m)
         for s in self.spaces[1:]:
