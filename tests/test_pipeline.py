@@ -46,8 +46,10 @@ def map_cli(*args: str | Path, wait: bool = True):
     cmd = [sys.executable, str(REPO / "tools" / "map.py"), *map(str, args), "--arch", "cpu",
            "--config", str(REPO / "configs" / "pear.yaml"), *[a for s in SMALL for a in ("--set", s)]]
     env = {**os.environ, "TI_CPU_MAX_NUM_THREADS": "1"}
-    if not wait:
-        return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    if not wait:   # Ctrl-C reaches it as at a terminal: a pytest-xdist worker ignores SIGINT, and
+        # a child inheriting that never raises KeyboardInterrupt
+        return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
 
 
