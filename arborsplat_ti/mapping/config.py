@@ -173,7 +173,9 @@ class MapperConfig:
     consolidate_epochs: int = 0          # label consolidation after the traversal (and the final
                                          # pass): this many rounds over all keyframes fitting the
                                          # semantic logits alone to every keyframe's labels, geometry
-                                         # and colour frozen (0 = none)
+                                         # and colour frozen (0 = none). 5 on the six presets: the
+                                         # final map's training views +0.022..+0.031 mIoU, held-out
+                                         # -0.004..-0.006 (README), so off
     consolidate_window: int = 16         # keyframes activated together in consolidation: windows of
                                          # this many consecutive keyframes, half overlapping
 
