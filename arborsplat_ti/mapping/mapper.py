@@ -161,10 +161,10 @@ class Mapper:
         if self.final_pass_done:                            # once (a resumed run may end twice)
             return {"steps": 0, "seconds": 0.0, "consolidation_steps": 0, "consolidation_seconds": 0.0}
         self.final_pass_done = True
-        n, k, cfg = self.cfg.refine_steps, len(self.memory), self.cfg
+        n, k = self.cfg.refine_steps, len(self.memory)
         t0 = time.perf_counter()
         for i in range(k if n else 0):
-            replay = self.memory.materialise(i, self.device, cfg.render_width, cfg.render_height, cfg.near_m, cfg.far_m)
+            replay = self.recall(i)
             self.store.activate(replay.view.points_world, replay.view.visible)
             for _ in range(n // k + (i < n % k)):
                 self.optimize_step(replay.view, None, replay.confidence)
@@ -191,8 +191,7 @@ class Mapper:
             starts.append(k - w)
         steps = 0
         for s in starts:
-            window = [self.memory.materialise(i, self.device, cfg.render_width, cfg.render_height, cfg.near_m,
-                                              cfg.far_m) for i in range(s, min(s + w, k))]
+            window = [self.recall(i) for i in range(s, min(s + w, k))]
             self.store.activate(window[0].view.points_world, VisibleUnion.of([r.view.visible for r in window]))
             for _ in range(cfg.consolidate_epochs):
                 for j in torch.randperm(len(window), generator=self.generator).tolist():
@@ -217,9 +216,12 @@ class Mapper:
         """The past keyframes replayed with this one, on the device (see mapping/replay.py)."""
         if not self.replays:
             return []
+        return [self.recall(i) for i in self.memory.select(view.points_world, self.generator)]
+
+    def recall(self, index: int) -> ReplayView:
+        """The memory's keyframe `index` on the device, at the mapper's render size."""
         cfg = self.cfg
-        return [self.memory.materialise(i, self.device, cfg.render_width, cfg.render_height, cfg.near_m, cfg.far_m)
-                for i in self.memory.select(view.points_world, self.generator)]
+        return self.memory.materialise(index, self.device, cfg.render_width, cfg.render_height, cfg.near_m, cfg.far_m)
 
     def visible_space(self, view: KeyframeView, replays: list[ReplayView]):
         """What activation keeps besides the voxel rule: the keyframe's visible space, and with

@@ -267,7 +267,8 @@ def prepare_view(frame: CameraFrame, T_world_cam: np.ndarray, target: SemanticTa
     f32 = dict(dtype=torch.float32, device=device)
     viewmat = torch.as_tensor(invert(np.asarray(T_world_cam, np.float64)), **f32)
     K_label = torch.as_tensor(cam.scaled(cfg.label_width, cfg.label_height).K, **f32)
-    sky_render = None if sky is None else sky_mask(mono, cfg.render_width, cfg.render_height, 0.5)
+    sky_render = (sky_mask(mono, cfg.render_width, cfg.render_height, 0.5)     # for L_d and L_sky
+                  if sky is not None and (cfg.depth_weight > 0 or cfg.sky_opacity_weight > 0) else None)
     depth_target = None
     if cfg.depth_weight > 0 and depth is not None:
         target_m = min_pool_depth(depth, cfg.render_width, cfg.render_height, cfg.near_m, cfg.max_stereo_depth_m)
