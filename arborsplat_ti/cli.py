@@ -568,7 +568,7 @@ def main(argv: list[str] | None = None) -> int:
     from .configtree import ConfigError
     from .data.formats import DatasetError
     from .fusion.helper import FusionHelperError
-    from .run import CheckpointMismatch, LabelWorkerError, RunError, RunFolderBusy
+    from .run import CheckpointMismatch, LabelWorkerError, RunError, RunFolderBusy, TrackingWorkerError
     from .segmentation import ModelUnavailable
 
     a = parser().parse_args(argv)
@@ -585,7 +585,7 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 130
     except (DatasetError, ConfigError, ModelUnavailable, RunError, RunFolderBusy, LabelWorkerError,
-            FusionHelperError, CheckpointMismatch, FileNotFoundError, FileExistsError, ValueError) as exc:
+            TrackingWorkerError, FusionHelperError, CheckpointMismatch, FileNotFoundError, FileExistsError, ValueError) as exc:
         kept = f"\nwhat was done is kept in {out}" if out is not None and Path(out).is_dir() else ""
         print(f"error: {exc}{kept}", file=sys.stderr)
         return 2

@@ -9,6 +9,11 @@ The child runs `child_main(inbox, outbox, *args)`: it reads messages with `inbox
 answers with `outbox.put((kind, payload))`. An exception in the child is sent to the parent as
 `("error", traceback text)` before the child exits with code 1, so the parent can name it.
 
+Logging: the child's log records at or above the parent's level (at spawn) travel on the same
+queue and `receive` hands them to the parent's logger of the same name, so a child's warning
+reads like the parent's own (same format, same per-logger levels) and none reaches the parent's
+code as a message.
+
 Parent death: a spawned child is re-parented when its parent dies (kill -9 included), and a
 queue's reader blocks forever on a parent that is gone. Each child therefore runs a watchdog
 thread that exits the process as soon as its parent PID changes (checked every
@@ -17,6 +22,8 @@ while any process holds its pipe, ends too: nothing of a killed run stays behind
 """
 from __future__ import annotations
 
+import logging
+import logging.handlers
 import multiprocessing as mp
 import os
 import queue
@@ -27,6 +34,7 @@ import traceback
 from typing import Any, Callable
 
 PARENT_CHECK_S = 0.5
+_LOG = "log"          # the message kind of a forwarded log record
 
 
 def _exit_with_parent(parent_pid: int) -> None:
@@ -36,8 +44,18 @@ def _exit_with_parent(parent_pid: int) -> None:
             os._exit(3)     # no cleanup: the parent that would read the results is gone
 
 
-def _child(main: Callable, inbox, outbox, parent_pid: int, args: tuple) -> None:
+class _ForwardLogs(logging.handlers.QueueHandler):
+    """Child side: each record, its message formatted (`prepare`), as ("log", record)."""
+
+    def enqueue(self, record: logging.LogRecord) -> None:
+        self.queue.put((_LOG, record))
+
+
+def _child(main: Callable, inbox, outbox, parent_pid: int, log_level: int, args: tuple) -> None:
     threading.Thread(target=_exit_with_parent, args=(parent_pid,), daemon=True).start()
+    root = logging.getLogger()
+    root.handlers[:] = [_ForwardLogs(outbox)]
+    root.setLevel(log_level)
     try:
         main(inbox, outbox, *args)
     except BaseException:
@@ -55,7 +73,8 @@ class WorkerProcess:
         self._in = ctx.Queue()          # unbounded: send never blocks or drops
         self._out = ctx.Queue()
         self._proc = ctx.Process(target=_child, name=name, daemon=True,
-                                 args=(main, self._in, self._out, os.getpid(), tuple(args)))
+                                 args=(main, self._in, self._out, os.getpid(),
+                                       logging.getLogger().getEffectiveLevel(), tuple(args)))
         self._proc.start()
         self.name = name
 
@@ -76,13 +95,20 @@ class WorkerProcess:
 
     def receive(self, timeout_s: float | None = None) -> tuple[str, Any] | None:
         """The next (kind, payload) from the child; None if none came within `timeout_s`
-        (0 or None: do not wait)."""
-        try:
-            if not timeout_s:
-                return self._out.get_nowait()
-            return self._out.get(timeout=timeout_s)
-        except queue.Empty:
-            return None
+        (0 or None: do not wait). Log records on the way are logged here (module docstring)."""
+        deadline = time.monotonic() + (timeout_s or 0.0)
+        while True:
+            try:
+                wait_s = deadline - time.monotonic()
+                message = self._out.get(timeout=wait_s) if wait_s > 0 else self._out.get_nowait()
+            except queue.Empty:
+                return None
+            if message[0] != _LOG:
+                return message
+            record = message[1]
+            logger = logging.getLogger(record.name)
+            if logger.isEnabledFor(record.levelno):
+                logger.handle(record)
 
     def abandon_input(self) -> None:
         """The child reads no more: stop the input queue's feeder thread from waiting (at exit)

@@ -524,7 +524,7 @@ def test_the_track_study_writes_tum_files_whose_ate_agrees_with_evo(tracked, tmp
         np.testing.assert_allclose(est, [k.T_world_robot for k in tr.keyframes], atol=1e-5)
         odo_stamps, odo = read_tum(tmp_path / f"odometry_{name}.tum")
         assert odo_stamps.tolist() == [s.stamp_ns for s in tr.scans]
-        np.testing.assert_allclose(odo, tr.source.world_poses(tr.scans), atol=1e-5)
+        np.testing.assert_allclose(odo, tr.source.result().scan_poses, atol=1e-5)
         assert m["timings"][name]["scans_predicted"] == tr.n_predicted
         ref = file_interface.read_tum_trajectory_file(str(tmp_path / f"gt_{name}.tum"))
         e = file_interface.read_tum_trajectory_file(str(tmp_path / f"trajectory_{name}.tum"))
@@ -535,6 +535,71 @@ def test_the_track_study_writes_tum_files_whose_ate_agrees_with_evo(tracked, tmp
         assert ape.get_statistic(metrics.StatisticsType.rmse) == pytest.approx(tr.ate.rmse, abs=2e-5)
         assert m[f"ate_{name}_m"] == pytest.approx(tr.ate.rmse, abs=2e-5)
     assert m["psnr_train_db"] is None and not (tmp_path / "map.ply").exists()   # no map stage
+
+
+def test_the_odometry_process_gives_the_keyframes_sweeps_and_track_of_odometry_in_the_run(tracked):
+    # The run tracks in its own process (run/tracking_worker.py): the same keyframes and poses as
+    # a KeyframeSource here, each keyframe's sweep deskewed with the track as it stood when the
+    # next keyframe was posed (what the run used when odometry ran one keyframe ahead of it), the
+    # same track; with the least room (one keyframe ahead) as with the default; at most N taken.
+    # One registration thread: its parallel sums are in thread order otherwise.
+    from arborsplat_ti.data.reader import open_sequence
+    from arborsplat_ti.run.keyframe_source import KeyframeSource
+    from arborsplat_ti.run.tracking_worker import TrackingWorker
+    seq_dir = tracked["pear_harvesting"][0]
+    val = open_sequence(seq_dir).val
+    config = OdometryConfig(max_num_threads=1)
+    source = KeyframeSource(val, "odometry", config, 1.0, 15.0)
+    expected, sweeps, last = [], {}, None
+    for kf in source:
+        if last is not None:
+            sweeps[last.index] = source.lidar_world(last.stamp_ns)
+        expected.append(kf)
+        last = kf
+    sweeps[last.index] = source.lidar_world(last.stamp_ns)
+    track = source.result()
+    for lookahead in (1, 3):
+        worker = TrackingWorker(seq_dir, "odometry", config, 1.0, 15.0, lookahead=lookahead)
+        try:
+            got = []
+            for kf in worker.keyframes(val, lidar=True):
+                assert kf.frame is val.inline_frames[[f.stamp_ns for f in val.inline_frames].index(kf.stamp_ns)]
+                np.testing.assert_array_equal(worker.lidar_world(kf), sweeps[kf.index])
+                got.append(kf)
+            assert [(k.index, k.stamp_ns) for k in got] == [(k.index, k.stamp_ns) for k in expected]
+            for a, b in zip(got, expected):
+                np.testing.assert_array_equal(a.T_world_robot, b.T_world_robot)
+                np.testing.assert_array_equal(a.T_world_robot_gt, b.T_world_robot_gt)
+            result = worker.result()
+            np.testing.assert_array_equal(result.scan_stamps_ns, track.scan_stamps_ns)
+            np.testing.assert_array_equal(result.scan_poses, track.scan_poses)
+            timed = {"ms_per_scan"}
+            assert {k: v for k, v in result.summary.items() if k not in timed} == \
+                {k: v for k, v in track.summary.items() if k not in timed}
+            assert result.predicted == track.predicted == 0 and len(result.seconds) == len(track.seconds)
+            # the next traversal on the same process, cut short
+            assert [k.index for k in worker.keyframes(val, max_keyframes=2)] == [0, 1]
+            assert 0 < len(worker.result().scan_stamps_ns) < len(track.scan_stamps_ns)
+        finally:
+            worker.close()
+
+
+def test_a_bad_scan_file_stops_the_odometry_process_with_its_name(tracked, tmp_path):
+    import shutil
+    from arborsplat_ti.data.formats import DatasetError
+    from arborsplat_ti.data.reader import open_sequence
+    from arborsplat_ti.run.tracking_worker import TrackingWorker
+    copy = tmp_path / "seq"
+    shutil.copytree(tracked["pear_harvesting"][0], copy)
+    bad = sorted((copy / "val" / "ouster" / "points").glob("*.ply"))[12]
+    bad.write_bytes(b"ply\nformat nonsense\n")
+    worker = TrackingWorker(copy, "odometry", OdometryConfig(), 1.0, 15.0)
+    try:
+        with pytest.raises(DatasetError, match=bad.name):
+            for kf in worker.keyframes(open_sequence(copy).val):
+                pass
+    finally:
+        worker.close()
 
 
 def test_bad_scans_on_disk_are_survived(tracked, tmp_path, caplog):

@@ -85,3 +85,27 @@ def test_children_and_the_resource_tracker_exit_when_the_parent_is_killed():
         assert not [p for p in pids if _alive(p)], "processes outlived their killed parent"
     finally:
         proc.kill()
+
+
+def _warn(inbox, outbox) -> None:
+    import logging
+    while (name := inbox.get()) is not None:
+        logging.getLogger(name).warning("from the child: %s", name)
+        logging.getLogger(name).info("below the parent's level")
+        outbox.put(("done", name))
+
+
+def test_a_childs_log_records_are_logged_by_the_parent_and_are_not_messages(caplog):
+    import logging
+    caplog.set_level(logging.WARNING)
+    logging.getLogger("tests.quiet").setLevel(logging.ERROR)     # a per-logger level of the parent
+    worker = WorkerProcess("test-warn", _warn, ())
+    try:
+        worker.send("tests.loud")
+        worker.send("tests.quiet")
+        assert _receive(worker) == ("done", "tests.loud") and _receive(worker) == ("done", "tests.quiet")
+    finally:
+        worker.terminate()
+        logging.getLogger("tests.quiet").setLevel(logging.NOTSET)
+    got = [(r.name, r.levelname, r.getMessage()) for r in caplog.records]
+    assert got == [("tests.loud", "WARNING", "from the child: tests.loud")]

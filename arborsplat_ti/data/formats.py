@@ -30,6 +30,9 @@ class DatasetError(RuntimeError):
         self.problem = problem
         super().__init__(f"{self.path}: {problem}")
 
+    def __reduce__(self):       # pickled by its two arguments: it travels from worker processes
+        return DatasetError, (self.path, self.problem)
+
 
 # --------------------------------------------------------------------------------------------
 # Stamps: nanoseconds split as in ROS, "<sec>-<nsec>" with nsec zero-padded to 9 digits.

@@ -223,6 +223,15 @@ class Traversal:
             self._recent_scans.popitem(last=False)
         return scan
 
+    def scan_before(self, stamp_ns: int) -> LidarScan:
+        """The LiDAR sweep that started last before `stamp_ns` (the first one if none did)."""
+        i = max(int(np.searchsorted(self._scan_starts_ns, stamp_ns, side="right")) - 1, 0)
+        return self.load_scan(*self.scan_files[i])
+
+    @cached_property
+    def _scan_starts_ns(self) -> np.ndarray:
+        return np.array([s for s, _ in self.scan_files], np.int64)
+
     def _read_scan(self, stamp_ns: int, path: Path) -> LidarScan:
         cols = read_ply(path, required=("x", "y", "z"))
         pts = np.stack([cols["x"], cols["y"], cols["z"]], axis=1).astype(np.float32)

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from ..data.formats import stamp_name, write_labels
+from ..data.reader import Traversal
 from ..evaluation.labels import LabelScore
 from ..evaluation.trajectory import write_tum
 from ..io.recording import Recorder
@@ -26,7 +27,7 @@ from ..mapping.mapper import KeyframeResult, Mapper
 from ..mapping.sh import eval_colors
 from ..mapping.views import KeyframeView
 from ..types import Keyframe, SemanticTarget
-from .keyframe_source import KeyframeSource
+from .keyframe_source import TrackResult
 
 
 @dataclass
@@ -96,14 +97,14 @@ class RunJournal:
         self.label_scores.setdefault(kf.traversal, LabelScore()).add(kf.frame, target)
 
     def keyframe(self, kf: Keyframe, target: SemanticTarget | None, mapped: MappedKeyframe | None,
-                 mapper: Mapper | None, source: KeyframeSource, t_kf: float, fusion_pending: int) -> None:
+                 mapper: Mapper | None, trav: Traversal, t_kf: float, fusion_pending: int) -> None:
         """Record a keyframe that was processed this run (not replayed), then report progress."""
         if self.recorder.enabled:      # nothing to convert or look up for a run without a recording
-            self._record(kf, target, mapped, mapper, source)
+            self._record(kf, target, mapped, mapper, trav)
         self.report(kf, None if mapped is None else mapped.result, t_kf, fusion_pending)
 
     def _record(self, kf: Keyframe, target: SemanticTarget | None, mapped: MappedKeyframe | None,
-                mapper: Mapper | None, source: KeyframeSource) -> None:
+                mapper: Mapper | None, trav: Traversal) -> None:
         rec = self.recorder
         if mapped is not None:
             r, v = mapped.result, mapped.view
@@ -116,8 +117,8 @@ class RunJournal:
         else:
             rec.log_keyframe(kf.stamp_ns, kf.traversal, kf.index, kf.T_world_cam, kf.camera.K, kf.frame.rgb,
                              None, None if target is None else target.labels, None)
-        scan = source.scan_before(kf.stamp_ns)
-        rec.log_scan(kf.stamp_ns, kf.T_world_robot @ source.traversal.calibration.T_robot_lidar, scan.points)
+        scan = trav.scan_before(kf.stamp_ns)
+        rec.log_scan(kf.stamp_ns, kf.T_world_robot @ trav.calibration.T_robot_lidar, scan.points)
         rec.log_trajectory(kf.stamp_ns, kf.traversal, np.array([p[:3, 3] for p in self.tracks[kf.traversal].poses]))
 
     def report(self, kf: Keyframe, result: KeyframeResult | None, t_kf: float, fusion_pending: int) -> None:
@@ -126,30 +127,29 @@ class RunJournal:
         if self.progress is not None:
             self.progress(Progress(kf.traversal, kf.index + 1, result, seconds, fusion_pending))
 
-    def end_traversal(self, source: KeyframeSource, label_seconds: list[float] | None, replayed: int) -> None:
-        trav = source.traversal
-        scans = source.scans
+    def end_traversal(self, trav: Traversal, odometry: TrackResult, label_seconds: list[float] | None,
+                      replayed: int) -> None:
         track = self.tracks[trav.name]
-        track.scan_stamps_ns = np.array([s.stamp_ns for s in scans], np.int64)
-        track.scan_poses = source.world_poses(scans)
+        track.scan_stamps_ns = odometry.scan_stamps_ns
+        track.scan_poses = odometry.scan_poses
         wall = time.perf_counter() - self._t_traversal
         timing = {
             "sensor_s": round((trav.scan_files[-1][0] - trav.scan_files[0][0]) / 1e9, 3),
             "wall_s": round(wall, 3),
-            "odometry_ms_per_scan": round(1e3 * float(np.mean([p.seconds for p in scans])), 3) if scans else None,
+            "odometry_ms_per_scan": (round(1e3 * float(np.mean(odometry.seconds)), 3)
+                                     if len(odometry.seconds) else None),
             "segmentation_ms_per_keyframe_median": (round(1e3 * statistics.median(label_seconds), 3)
                                                     if label_seconds else None),
             "keyframe_s_median": round(statistics.median(self._keyframe_s), 4) if self._keyframe_s else None,
             "replayed_keyframes": replayed,
-            "scans_predicted": sum(p.status == "predicted" for p in scans),
+            "scans_predicted": odometry.predicted,
             # settings in use, registered / predicted / degenerate / not deskewed scans
-            "odometry": source.odometry.summary() if source.odometry is not None else None,
+            "odometry": odometry.summary,
         }
         timing["realtime_factor"] = round(timing["sensor_s"] / timing["wall_s"], 4)
         self.timings[trav.name] = timing
-        if source.odometry is not None:   # scans not registered (degenerate, too few points) and what was done
-            for stamp_ns, what in source.odometry.events:
-                self.recorder.log_warning(stamp_ns, f"odometry/{trav.name}", f"scan {stamp_ns}: {what}")
+        for stamp_ns, what in odometry.events:   # scans not registered (degenerate, too few points), what was done
+            self.recorder.log_warning(stamp_ns, f"odometry/{trav.name}", f"scan {stamp_ns}: {what}")
 
     def write_tracks(self) -> None:
         for name, tr in self.tracks.items():

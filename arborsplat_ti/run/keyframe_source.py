@@ -11,10 +11,12 @@ Poses "ground-truth": the selector on the ground-truth poses (mapping or fusion 
 odometry error).
 
 `lidar_world(stamp)` gives a keyframe's LiDAR sweep in the world, each point deskewed with the
-robot pose at its own firing time, from the same poses the keyframes carry.
+robot pose at its own firing time, from the same poses the keyframes carry; `result()` what the
+traversal's odometry did (every scan's pose, timings, events), once it has run.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from typing import Iterator
 
 import numpy as np
@@ -26,6 +28,19 @@ from ..odometry import LidarOdometry, OdometryConfig, ScanPose
 from ..types import Keyframe
 
 POSES = ("odometry", "ground-truth")
+
+
+@dataclass
+class TrackResult:
+    """Every scan the odometry registered, in the world, and how it went (empty with ground-truth
+    poses)."""
+
+    scan_stamps_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # (S,) pose instants
+    scan_poses: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))      # (S, 4, 4) T_world_robot
+    seconds: np.ndarray = field(default_factory=lambda: np.zeros(0))                 # (S,) registration wall time
+    predicted: int = 0                  # scans whose pose was predicted (bad or degenerate)
+    summary: dict | None = None         # `LidarOdometry.summary()`; None with ground-truth poses
+    events: list[tuple[int, str]] = field(default_factory=list)   # (scan stamp, what) of scans not registered
 
 
 class KeyframeSource:
@@ -43,17 +58,22 @@ class KeyframeSource:
         self.odometry = (LidarOdometry(odometry, traversal.calibration.T_robot_lidar)
                          if poses == "odometry" else None)
         self.T_world_odom: np.ndarray | None = None   # (4, 4) the odometry frame in the world
-        self._scan_stamps_ns = np.array([s for s, _ in traversal.scan_files], np.int64)   # (S,) sweep starts
 
     @property
     def scans(self) -> list[ScanPose]:
         """Every registered scan's pose in the odometry frame (empty with ground-truth poses)."""
         return list(self.odometry.track) if self.odometry is not None else []
 
-    def world_poses(self, scans: list[ScanPose]) -> np.ndarray:
-        """(S, 4, 4) the scans' T_world_robot in the world (the odometry frame placed by its anchor)."""
+    def result(self) -> TrackResult:
+        """The odometry's track so far in the world (the odometry frame placed by its anchor)."""
+        if self.odometry is None:
+            return TrackResult()
+        scans = self.scans
         anchor = np.eye(4) if self.T_world_odom is None else self.T_world_odom
-        return np.array([anchor @ s.T_world_robot for s in scans]).reshape(-1, 4, 4)
+        return TrackResult(np.array([s.stamp_ns for s in scans], np.int64),
+                           np.array([anchor @ s.T_world_robot for s in scans]).reshape(-1, 4, 4),
+                           np.array([s.seconds for s in scans]), sum(s.status == "predicted" for s in scans),
+                           self.odometry.summary(), list(self.odometry.events))
 
     def __iter__(self) -> Iterator[Keyframe]:
         trav = self.traversal
@@ -82,16 +102,11 @@ class KeyframeSource:
         s = np.clip(np.asarray(stamps_ns, np.int64), self.odometry.stamps_ns[0], self.odometry.stamps_ns[-1])
         return self.T_world_odom @ self.odometry.poses_at(s)
 
-    def scan_before(self, stamp_ns: int):
-        """The LiDAR sweep that started last before `stamp_ns` (the first one if none did)."""
-        i = max(int(np.searchsorted(self._scan_stamps_ns, stamp_ns, side="right")) - 1, 0)
-        return self.traversal.load_scan(*self.traversal.scan_files[i])
-
     def lidar_world(self, stamp_ns: int) -> np.ndarray:
         """(L, 3) world points of the sweep before `stamp_ns`, each deskewed with the robot pose
         at its own firing time."""
         trav = self.traversal
-        scan = self.scan_before(stamp_ns)
+        scan = trav.scan_before(stamp_ns)
         if len(scan.points) == 0:
             return np.zeros((0, 3))
         t_ns = scan.stamp_ns + np.round(scan.t.astype(np.float64) * 1e9).astype(np.int64)

@@ -4,7 +4,8 @@
 
 Per traversal (training first, then validation), keyframe by keyframe:
 1-2. LiDAR odometry on the scan stream and keyframe selection (`KeyframeSource`; or the selector
-     on ground-truth poses), running one keyframe ahead of the rest;
+     on ground-truth poses) in the odometry process (`TrackingWorker`), a few keyframes ahead of
+     the rest;
 3-4. segmenter + ground-plane tracker + height prior in the segmentation process (`LabelWorker`);
  -   label transfer: every keyframe of both traversals, with its posterior, at its estimated pose,
      to the fusion helper process (`fusion.FusionHelper`), which publishes the semantic cloud;
@@ -19,8 +20,8 @@ Stages: `RunOptions.stages` says which of track, label, fuse, map run; the offli
 the same run with fewer stages (`arborsplat track`: track; `label`: track + label on
 ground-truth poses; `fuse`: track + label + fuse on ground-truth poses).
 
-Processes: main (odometry, the mapper, bookkeeping), the segmentation process and the fusion
-helper, both spawned children that exit with their parent (`arborsplat_ti.process`).
+Processes: main (the mapper, bookkeeping), the odometry process, the segmentation process and
+the fusion helper, spawned children that exit with their parent (`arborsplat_ti.process`).
 
 Interruption: after training keyframes the mapper, the training-view scores and the run state go
 to RUN_DIR/checkpoint.pt (`Checkpointer`); `resume=True` replays odometry and segmentation over
@@ -32,7 +33,6 @@ run's map. On Ctrl-C or an error the map so far and the tracks are written too.
 from __future__ import annotations
 
 import importlib.metadata
-import itertools
 import json
 import logging
 import os
@@ -67,8 +67,8 @@ from ..types import Keyframe, SemanticTarget
 from .checkpoint import Checkpointer
 from .folder import RunFolder, sequence_fingerprint
 from .journal import MappedKeyframe, Progress, RunJournal
-from .keyframe_source import KeyframeSource
 from .label_worker import LabelWorker
+from .tracking_worker import TrackingWorker
 
 log = logging.getLogger(__name__)
 
@@ -148,6 +148,7 @@ class OnlineRun:
         self.live_mono_depth = self._live_mono_depth() if labels else None
         self.out = Path(out_dir)
         self.progress = progress
+        self.tracker: TrackingWorker | None = None
         self.labels: LabelWorker | None = None
         self.fusion: FusionHelper | None = None
         self.fusion_result: FusionResult | None = None
@@ -244,6 +245,9 @@ class OnlineRun:
             log.info("resuming %s after %d training keyframes", self.out, self.start)
 
     def _start_workers(self) -> None:
+        cfg = self.cfg
+        self.tracker = TrackingWorker(self.seq.root, self.opts.poses, cfg.odometry, cfg.keyframe_translation_m,
+                                      cfg.keyframe_rotation_deg)
         if self.species is None:
             return
         self.labels = LabelWorker(self.seq.root, self.cfg.height_prior_config(self.species), self.cfg.segmenter,
@@ -253,23 +257,23 @@ class OnlineRun:
                                        threads=self.cfg.fusion_threads)
 
     def _stop_workers(self) -> None:
+        if self.tracker is not None:
+            self.tracker.close()
         if self.labels is not None:
             self.labels.close()
         if self.fusion is not None:
             self.fusion.terminate()
 
     # ------------------------------------------------------------------------------------------
-    def _keyframes(self, source: KeyframeSource) -> Iterator[Keyframe]:
-        stream = iter(source)
-        if source.traversal.name == "train" and self.opts.max_keyframes is not None:
-            stream = itertools.takewhile(lambda kf: kf.index < self.opts.max_keyframes, stream)
-        return stream
+    def _wants_lidar(self, trav: Traversal) -> bool:
+        """Whether the traversal's keyframes need their LiDAR sweeps: the fusion's range gate, the
+        map's LiDAR points."""
+        return self.fusion is not None or (trav.name == "train" and self.mapper is not None
+                                           and self.cfg.mapper.lidar_points)
 
     def _run_traversal(self, trav: Traversal) -> None:
-        cfg = self.cfg
-        source = KeyframeSource(trav, self.opts.poses, cfg.odometry, cfg.keyframe_translation_m,
-                                cfg.keyframe_rotation_deg)
-        stream = self._keyframes(source)
+        stream = self.tracker.keyframes(trav, self.opts.max_keyframes if trav.name == "train" else None,
+                                        lidar=self._wants_lidar(trav))
         upcoming: deque[Keyframe] = deque()    # released and sent to labelling, not yet processed
         t_start = self.journal.start_traversal(trav.name)
         self._release(stream, upcoming)
@@ -282,12 +286,13 @@ class OnlineRun:
             t_kf = time.perf_counter()
             kf = upcoming.popleft()
             self._release(stream, upcoming)    # odometry runs ahead while kf is labelled
-            self._keyframe(kf, source, upcoming, t_start, t_kf)
+            self._keyframe(kf, trav, upcoming, t_start, t_kf)
         if trav.name == "train" and self.mapper is not None:
             self.final_pass = self.mapper.final_pass()     # --refine-steps N (none by default)
             self._checkpoint(final=True)
             save_map(self.out / "map.ply", self.mapper.store)   # the map as trained: validation never changes it
-        self.journal.end_traversal(source, None if self.labels is None else self.labels.seconds.get(trav.name),
+        self.journal.end_traversal(trav, self.tracker.result(),
+                                   None if self.labels is None else self.labels.seconds.get(trav.name),
                                    self.start if trav.name == "train" else 0)
 
     def _release(self, stream: Iterator[Keyframe], upcoming: deque[Keyframe]) -> None:
@@ -298,7 +303,7 @@ class OnlineRun:
             self.labels.submit(kf)
         upcoming.append(kf)
 
-    def _keyframe(self, kf: Keyframe, source: KeyframeSource, upcoming: deque[Keyframe], t_start: float,
+    def _keyframe(self, kf: Keyframe, trav: Traversal, upcoming: deque[Keyframe], t_start: float,
                   t_kf: float) -> None:
         """One keyframe through Fig. 1: pose, labels, fusion, map."""
         self.journal.pose(kf)                                               # 1-2. its pose
@@ -308,8 +313,7 @@ class OnlineRun:
         replayed = kf.traversal == "train" and kf.index < self.start
         maps = kf.traversal == "train" and self.mapper is not None and not replayed
         # the keyframe's LiDAR sweep, deskewed: the fusion's range gate and the map's points
-        lidar = (source.lidar_world(kf.stamp_ns)
-                 if self.fusion is not None or (maps and self.cfg.mapper.lidar_points) else None)
+        lidar = self.tracker.lidar_world(kf) if self._wants_lidar(trav) else None
         if self.fusion is not None:                                         # label transfer (helper)
             self.fusion.put(FusionInput.from_keyframe(kf, target, lidar_world=lidar))
             self.fusion.poll()
@@ -319,7 +323,7 @@ class OnlineRun:
             self.done = kf.index + 1
             self._checkpoint()
         if not replayed:
-            self.journal.keyframe(kf, target, mapped, self.mapper, source, t_kf,
+            self.journal.keyframe(kf, target, mapped, self.mapper, trav, t_kf,
                                   self.fusion.pending if self.fusion is not None else 0)
         else:
             self.journal.report(kf, None, t_kf, self.fusion.pending if self.fusion is not None else 0)
