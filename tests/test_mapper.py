@@ -163,6 +163,19 @@ def test_a_keyframes_points_meet_the_blocks_of_the_cells_they_touch():
     assert near(lo, hi, np.zeros(len(lo))).tolist() == [True, False, True, True, False]
 
 
+def test_the_warm_up_keyframe_runs_every_stage_of_a_keyframe():
+    # warm_up maps views.synthetic_view so that every kernel a keyframe calls has run before the
+    # "until next" clock starts: activation, seeding, the render and its gradient with every
+    # class, the evaluation and a refinement that densifies
+    from arborsplat_ti.classes import NUM_CLASSES
+    from arborsplat_ti.mapping.views import synthetic_view
+    for cfg in (MapperConfig(), MapperConfig(depth_weight=1.0, render_width=96, render_height=60)):
+        r = Mapper(cfg).process_keyframe(synthetic_view(cfg, "cpu"), should_stop=lambda: True)
+        assert r.steps == 1 and r.seeded > 1000 and r.pairs > 0 and r.refine.cloned + r.refine.split > 0
+        assert np.unique(r.labels).tolist() == list(range(NUM_CLASSES))
+        assert r.labels.shape == (cfg.label_height, cfg.label_width)
+
+
 def test_visible_space_activates_what_the_keyframe_sees():
     """A camera at the origin looking down +z at a wall 4 m away (left half) and sky (right half):
     Gaussians in front of the wall, within its noise margin, or against the sky are seen; those

@@ -41,7 +41,17 @@ from .refinement import DensifyStats, RefineStats, refine
 from .replay import KeyframeMemory, ReplayView, VisibleUnion
 from .seeding import seed_gaussians
 from .sh import eval_colors
-from .views import KeyframeView
+from .views import KeyframeView, synthetic_view
+
+
+def warm_up(cfg: MapperConfig, device: torch.device | str) -> float:
+    """Map a synthetic keyframe (`views.synthetic_view`) with one step on a scratch mapper, so
+    that every kernel a keyframe runs has run once: Taichi compiles (or loads from its cache)
+    each kernel at its first call, about 3 s on the development CPU, which the first keyframe of
+    the "until next" schedule would otherwise pay out of its time. Returns the seconds it took."""
+    t0 = time.perf_counter()
+    Mapper(cfg, device).process_keyframe(synthetic_view(cfg, device), should_stop=lambda: True)
+    return time.perf_counter() - t0
 
 
 @dataclass

@@ -22,15 +22,22 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
-from ..classes import IGNORE, SKY
+from ..classes import IGNORE, NUM_CLASSES, SKY
 from ..data.reader import CameraFrame, backproject
 from ..geometry import invert
 from ..imaging import min_pool_depth, photometric_target, resize_labels, sky_mask
 from ..types import SemanticTarget
 from .config import MapperConfig
 from .render import within_side_planes
+
+
+def _max_3x3(x: np.ndarray, r: int) -> np.ndarray:
+    """(h, w) -> (h, w): the max over the 3 x 3 pixels `r` apart about each pixel (-inf beyond the
+    image), as rows then columns (a max is separable)."""
+    p = np.pad(x, r, constant_values=-np.inf)
+    rows = np.maximum(np.maximum(p[:-2 * r], p[r:-r]), p[2 * r:])                    # (h, w + 2 r)
+    return np.maximum(np.maximum(rows[:, :-2 * r], rows[:, r:-r]), rows[:, 2 * r:])
 
 
 @dataclass
@@ -61,21 +68,20 @@ class VisibleSpace:
     def __post_init__(self):
         # the deepest seen depth (surface + margin) within a window of radius 0, 1, 2, 4, ... px
         # about each pixel (-inf where the window holds no depth), until the radius passes a
-        # quarter of the image's larger side; each level a 3 x 3 max with dilation r of the one
-        # of radius r (radius 2 r)
-        s = self.surface_m
-        limit = torch.where(s > 0, s + torch.clamp_min(self.margin_rel * s, self.margin_m),
-                            torch.full_like(s, -torch.inf))
+        # quarter of the image's larger side; each level the max over the 3 x 3 pixels r apart of
+        # the one of radius r (radius 2 r; the first, radius 1, of the limit itself)
+        s = self.surface_m.cpu().numpy()
+        with np.errstate(invalid="ignore"):       # inf (sky) stays inf
+            limit = np.where(s > 0, s + np.maximum(self.margin_rel * s, self.margin_m), -np.inf).astype(np.float32)
         levels, r = [limit], 1
-        level = F.max_pool2d(limit[None, None], 3, stride=1, padding=1)[0, 0]
+        level = _max_3x3(limit, 1)
         while True:
             levels.append(level)
             if 2 * r > max(s.shape) // 2:
                 break
-            level = F.max_pool2d(F.pad(level[None, None], (r, r, r, r), value=-torch.inf), 3, stride=1,
-                                 dilation=r)[0, 0]
+            level = _max_3x3(level, r)
             r *= 2
-        self.limit_levels = torch.stack(levels)
+        self.limit_levels = torch.from_numpy(np.stack(levels))
 
     def contains(self, means: torch.Tensor, reach_m: torch.Tensor) -> torch.Tensor:
         """(N, 3) world means, (N,) footprint reach [m] (`Rows.reach_m`) -> (N,) bool seen by the
@@ -294,3 +300,42 @@ def prepare_view(frame: CameraFrame, T_world_cam: np.ndarray, target: SemanticTa
         vetoed=vetoed, depth_m=depth_target,
         sky=torch.from_numpy(sky_render).to(device) if sky_render is not None and cfg.sky_opacity_weight > 0 else None,
     )
+
+
+SYNTHETIC_WALL_M = 3.0
+"""Depth of the wall a synthetic keyframe faces [m]."""
+
+
+def synthetic_view(cfg: MapperConfig, device: torch.device | str) -> KeyframeView:
+    """A keyframe at the world origin (OpenCV axes) facing a wall `SYNTHETIC_WALL_M` ahead, of
+    random colour and labelled in vertical bands of every class, under a band of sky: what
+    `mapper.warm_up` maps so that every kernel of a keyframe runs once. One point per 2 x 2 pixels
+    of the wall; the camera's focal length is the image width (a 53 deg field of view)."""
+    W, H, w, h = cfg.render_width, cfg.render_height, cfg.label_width, cfg.label_height
+    z = SYNTHETIC_WALL_M
+    K = np.array([[W, 0.0, W / 2], [0.0, W, H / 2], [0.0, 0.0, 1.0]])
+    K_label = K * np.array([[w / W], [h / H], [1.0]])
+    sky_rows, sky_label_rows = H // 8, h // 8
+    image = np.random.default_rng(0).random((H, W, 3), dtype=np.float32)
+    image[:sky_rows] = 0.0                                         # the photometric target's sky is black
+    v, u = np.mgrid[sky_rows:H:2, 0:W:2]
+    u, v = u.ravel(), v.ravel()
+    pts = np.stack([(u + 0.5 - K[0, 2]) / K[0, 0] * z, (v + 0.5 - K[1, 2]) / K[1, 1] * z, np.full(len(u), z)], 1)
+    labels_np = np.broadcast_to((np.arange(w) * NUM_CLASSES // w).astype(np.uint8), (h, w)).copy()
+    labels_np[:sky_label_rows] = SKY
+    surface = np.full((h, w), z, np.float32)
+    surface[:sky_label_rows] = np.inf
+    depth = np.full((H, W), z, np.float32)
+    depth[:sky_rows] = 0.0
+    f32 = dict(dtype=torch.float32, device=device)
+    viewmat, K_label_t = torch.eye(4, **f32), torch.as_tensor(K_label, **f32)
+    return KeyframeView(
+        stamp_ns=0, T_world_cam=np.eye(4), viewmat=viewmat, K_render=torch.as_tensor(K, **f32), K_label=K_label_t,
+        width=W, height=H, label_width=w, label_height=h, image=torch.from_numpy(image).to(device),
+        labels=torch.from_numpy(labels_np.astype(np.int64)).to(device), labels_np=labels_np, posterior=None,
+        points_world=torch.as_tensor(pts, **f32), point_rgb=torch.as_tensor(image[v, u], **f32),
+        point_pixel=np.stack([u, v], 1), point_depth=pts[:, 2].astype(np.float32), full_size=(W, H), gt_labels=None,
+        visible=(VisibleSpace(viewmat, K_label_t, torch.from_numpy(surface), cfg.near_m, cfg.far_m)
+                 if cfg.activate_visible else None),
+        depth_m=torch.from_numpy(depth).to(device) if cfg.depth_weight > 0 else None,
+        sky=torch.from_numpy(depth == 0).to(device) if cfg.sky_opacity_weight > 0 else None)

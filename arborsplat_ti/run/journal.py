@@ -79,12 +79,10 @@ class RunJournal:
         self._keyframe_s: list[float] = []
         self._t_traversal = 0.0
 
-    def start_traversal(self, name: str) -> float:
-        """Returns the traversal's start time (perf_counter), the replay clock's origin."""
+    def start_traversal(self, name: str) -> None:
         self.tracks[name] = Track()
         self._keyframe_s = []
         self._t_traversal = time.perf_counter()
-        return self._t_traversal
 
     def pose(self, kf: Keyframe) -> None:
         track = self.tracks[kf.traversal]

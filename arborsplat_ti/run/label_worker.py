@@ -46,6 +46,7 @@ def _label_main(in_q, out_q, root: str, prior: HeightPriorConfig, segmenter_kind
         return
     frames = {name: {f.stamp_ns: f for f in trav.inline_frames} for name, trav in seq.traversals.items()}
     labelers: dict[str, SemanticLabeler] = {}
+    out_q.put(("ready", None))
     while (msg := in_q.get()) is not None:
         name, index, stamp_ns = msg
         frame = frames[name][stamp_ns]
@@ -78,36 +79,52 @@ class LabelWorker:
         self._proc = WorkerProcess("arborsplat-segmentation", _label_main,
                                    (str(root), prior, segmenter_kind, prompts, mono_depth))
         self._done: dict[tuple[str, int], tuple] = {}
+        self._images: dict[tuple[str, int], Path | None] = {}   # submitted, not yet taken: their images
+        self._ready = False
         self.seconds: dict[str, list[float]] = {}
 
     def submit(self, kf: Keyframe) -> None:
+        self._images[(kf.traversal, int(kf.index))] = kf.frame.paths.get("rgb")
         self._proc.send((kf.traversal, int(kf.index), int(kf.stamp_ns)))
+
+    def wait_ready(self) -> None:
+        """Wait until the segmenter (and the live depth model) is loaded in the child."""
+        while not self._ready:
+            self._receive()
 
     def get(self, kf: Keyframe) -> SemanticTarget:
         """The keyframe's target; a live monocular depth goes into `kf.frame` (mono_inv_depth)."""
         key = (kf.traversal, int(kf.index))
         while key not in self._done:
-            message = self._proc.receive(_POLL_S)
-            if message is None:
-                if not self._proc.alive:
-                    raise LabelWorkerError(f"segmentation process died (exit code {self._proc.exitcode})")
-                continue
-            kind, payload = message
-            if kind == "unavailable":
-                raise LabelWorkerError(payload)
-            if kind == "error":
-                raise LabelWorkerError(f"segmentation failed at start-up: {payload}")
-            if kind == "failed":
-                name, index, why = payload
-                raise LabelWorkerError(f"segmentation failed at {name} keyframe {index} "
-                                       f"({kf.frame.paths.get('rgb')}): {why}")
-            name, index, target, depth, seconds = payload
-            self._done[(name, index)] = (target, depth)
-            self.seconds.setdefault(name, []).append(seconds)
+            self._receive()
         target, depth = self._done.pop(key)
+        self._images.pop(key)
         if depth is not None:
             kf.frame.supply_mono_inv_depth(depth)
         return target
+
+    def _receive(self) -> None:
+        """One message from the child, if one comes within _POLL_S."""
+        message = self._proc.receive(_POLL_S)
+        if message is None:
+            if not self._proc.alive:
+                raise LabelWorkerError(f"segmentation process died (exit code {self._proc.exitcode})")
+            return
+        kind, payload = message
+        if kind == "ready":
+            self._ready = True
+        elif kind == "unavailable":
+            raise LabelWorkerError(payload)
+        elif kind == "error":
+            raise LabelWorkerError(f"segmentation failed at start-up: {payload}")
+        elif kind == "failed":
+            name, index, why = payload
+            raise LabelWorkerError(f"segmentation failed at {name} keyframe {index} "
+                                   f"({self._images.get((name, index))}): {why}")
+        else:
+            name, index, target, depth, seconds = payload
+            self._done[(name, index)] = (target, depth)
+            self.seconds.setdefault(name, []).append(seconds)
 
     def close(self) -> None:
         if self._proc.alive:

@@ -12,8 +12,10 @@ Per traversal (training first, then validation), keyframe by keyframe:
 5-7. the mapper on training keyframes only (`Mapper.process_keyframe`): either
      `steps_per_keyframe` steps (the deterministic schedule: the work does not depend on the
      machine's speed) or until the next keyframe is due in a replay of the keyframe stamps at
-     `speed` x real time ("until next"). Validation keyframes are never optimised; the
-     evaluation renders them from the final map.
+     `speed` x real time ("until next"; the replay's clock starts when the first keyframe is
+     posed, with the segmenter loaded and the mapper's kernels compiled, as a robot starts its
+     drive with the system up). Validation keyframes are never optimised; the evaluation renders
+     them from the final map.
 Then the outputs are written and the run folder is scored (`evaluation.run_metrics`).
 
 Stages: `RunOptions.stages` says which of track, label, fuse, map run; the offline studies are
@@ -59,7 +61,7 @@ from ..inventory import run_inventory
 from ..io.recording import make_recorder
 from ..mapping.config import apply_variant
 from ..mapping.map_io import save_map
-from ..mapping.mapper import Mapper
+from ..mapping.mapper import Mapper, warm_up
 from ..mapping.views import prepare_view
 from ..segmentation.mono_depth import DEPTH_ANYTHING_DIR_ENV, find_depth_anything_weights
 from ..segmentation.segmenter import SEGMENTER_KINDS, find_sam3_weights
@@ -235,6 +237,8 @@ class OnlineRun:
         lpips, status = load_lpips(self.opts.device)
         log.info("LPIPS: %s", status)
         self.score = TrainingViewScore(self.mapper.window, lpips)
+        if self.opts.steps_per_keyframe is None:    # "until next": compile before the clock starts
+            log.info("mapper kernels warmed up in %.1f s", warm_up(mcfg, self.opts.device))
         torch.manual_seed(mcfg.seed)
         if state is not None:
             self.mapper.load_state_dict(state["mapper"])
@@ -275,8 +279,12 @@ class OnlineRun:
         stream = self.tracker.keyframes(trav, self.opts.max_keyframes if trav.name == "train" else None,
                                         lidar=self._wants_lidar(trav))
         upcoming: deque[Keyframe] = deque()    # released and sent to labelling, not yet processed
-        t_start = self.journal.start_traversal(trav.name)
-        self._release(stream, upcoming)
+        self.tracker.wait_ready()              # the workers are up (the segmenter loaded)
+        if self.labels is not None:
+            self.labels.wait_ready()
+        self.journal.start_traversal(trav.name)
+        self._release(stream, upcoming)        # the first keyframe posed: the replay's clock starts
+        t_start = time.perf_counter()
         if not upcoming:
             why = "too short, or no camera frame within the LiDAR track"
             if trav.name == "train":

@@ -49,6 +49,7 @@ def _tracking_main(in_q, out_q, root: str, poses: str, odometry: OdometryConfig,
 
     logging.getLogger("arborsplat_ti.data.reader").setLevel(logging.ERROR)   # the parent said them once
     seq = open_sequence(root)
+    out_q.put(("ready", None))
     while (msg := in_q.get()) is not None:
         kind, payload = msg
         if kind != "traversal":        # a credit the last traversal did not need
@@ -100,6 +101,12 @@ class TrackingWorker:
         self._posed: deque[tuple] = deque()
         self._sweeps: dict[int, np.ndarray] = {}
         self._result: TrackResult | None = None
+        self._ready = False
+
+    def wait_ready(self) -> None:
+        """Wait until the child has opened the sequence."""
+        while not self._ready:
+            self._receive()
 
     def keyframes(self, trav: Traversal, max_keyframes: int | None = None, lidar: bool = False) -> Iterator[Keyframe]:
         """The traversal's keyframes (at most `max_keyframes`), each with its frame of `trav`;
@@ -138,7 +145,9 @@ class TrackingWorker:
                 raise TrackingWorkerError(f"odometry process died (exit code {self._proc.exitcode})")
             return
         kind, payload = message
-        if kind == "keyframe":
+        if kind == "ready":
+            self._ready = True
+        elif kind == "keyframe":
             self._posed.append(payload)
         elif kind == "lidar":
             self._sweeps[payload[0]] = payload[1]
