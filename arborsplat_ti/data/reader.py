@@ -205,8 +205,8 @@ class Traversal:
     frames: dict[str, list[CameraFrame]] = field(default_factory=dict)  # camera name -> frames
     missing: dict[str, str] = field(default_factory=dict)  # part -> what its absence disables
     # The scans read last, by stamp: odometry reads each scan once, and a keyframe's sweep is
-    # wanted again by the mapper and the recording while odometry runs a keyframe (10-30 scans)
-    # ahead, so each file is read once.
+    # wanted again (deskewed for the fusion and the map once the next keyframe is posed, 10-30
+    # scans later), so each file is read once.
     _recent_scans: OrderedDict = field(default_factory=OrderedDict, repr=False, compare=False)
     _gt_interpolator: PoseInterpolator | None = field(default=None, repr=False, compare=False)
 
