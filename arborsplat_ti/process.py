@@ -18,14 +18,18 @@ Parent death: a spawned child is re-parented when its parent dies (kill -9 inclu
 queue's reader blocks forever on a parent that is gone. Each child therefore runs a watchdog
 thread that exits the process as soon as its parent PID changes (checked every
 `PARENT_CHECK_S`). With the children gone, the multiprocessing resource tracker, which lives
-while any process holds its pipe, ends too: nothing of a killed run stays behind.
+while any process holds its pipe, ends too: nothing of a killed run stays behind. The same
+watchdog serves other spawned children (`exit_with_parent`: the generator's process pool), and
+`ends_with_parent` a command started with subprocess (the route benchmark's mapping run).
 """
 from __future__ import annotations
 
+import ctypes
 import logging
 import logging.handlers
 import multiprocessing as mp
 import os
+import signal
 import queue
 import sys
 import threading
@@ -35,13 +39,26 @@ from typing import Any, Callable
 
 PARENT_CHECK_S = 0.5
 _LOG = "log"          # the message kind of a forwarded log record
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
-def _exit_with_parent(parent_pid: int) -> None:
-    while True:
-        time.sleep(PARENT_CHECK_S)
-        if os.getppid() != parent_pid:
-            os._exit(3)     # no cleanup: the parent that would read the results is gone
+def ends_with_parent() -> None:
+    """The `preexec_fn` of a `subprocess.Popen` whose child must not outlive this process: the
+    kernel sends the child SIGTERM when its parent dies (Linux `prctl(PR_SET_PDEATHSIG)`;
+    elsewhere nothing)."""
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+def exit_with_parent(parent_pid: int) -> None:
+    """In a spawned child: end this process as soon as its parent `parent_pid` is gone (a watchdog
+    thread; also for children this module does not start, e.g. a process pool's workers)."""
+    def watch() -> None:
+        while True:
+            time.sleep(PARENT_CHECK_S)
+            if os.getppid() != parent_pid:
+                os._exit(3)     # no cleanup: the parent that would read the results is gone
+    threading.Thread(target=watch, daemon=True).start()
 
 
 class _ForwardLogs(logging.handlers.QueueHandler):
@@ -52,7 +69,7 @@ class _ForwardLogs(logging.handlers.QueueHandler):
 
 
 def _child(main: Callable, inbox, outbox, parent_pid: int, log_level: int, args: tuple) -> None:
-    threading.Thread(target=_exit_with_parent, args=(parent_pid,), daemon=True).start()
+    exit_with_parent(parent_pid)
     root = logging.getLogger()
     root.handlers[:] = [_ForwardLogs(outbox)]
     root.setLevel(log_level)

@@ -109,3 +109,70 @@ def test_a_childs_log_records_are_logged_by_the_parent_and_are_not_messages(capl
         logging.getLogger("tests.quiet").setLevel(logging.NOTSET)
     got = [(r.name, r.levelname, r.getMessage()) for r in caplog.records]
     assert got == [("tests.loud", "WARNING", "from the child: tests.loud")]
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for stat in os.listdir("/proc"):
+        if stat.isdigit():
+            try:
+                with open(f"/proc/{stat}/stat") as f:
+                    if int(f.read().rsplit(")", 1)[1].split()[1]) == pid:
+                        out.append(int(stat))
+            except (FileNotFoundError, ProcessLookupError):
+                continue
+    return out
+
+
+def test_the_generators_workers_exit_when_it_is_killed(tmp_path):
+    # the orchard generator renders in a process pool (sim/generate.py); its workers watch their
+    # parent as the run's workers do, so a generator killed mid-sequence leaves none rendering on
+    parent = textwrap.dedent(f"""
+        from arborsplat_ti.sim.generate import generate
+
+        if __name__ == "__main__":
+            generate("pear_harvesting", {str(tmp_path / "seq")!r}, frames=3000, val_frames=10, width=64, height=40,
+                     progress=False, jobs=2)
+    """)
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    proc = subprocess.Popen([sys.executable, "-c", parent], cwd=repo)
+    try:
+        rgb = tmp_path / "seq" / "train" / "zed_multi"
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline and not (rgb.is_dir() and any(rgb.glob("*/rgb/*"))):
+            assert proc.poll() is None, "the generator ended before the test could kill it"
+            time.sleep(0.2)
+        workers = _children(proc.pid)
+        assert len(workers) >= 3 and all(_alive(p) for p in workers)   # two workers, the resource tracker
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+        deadline = time.monotonic() + 10 * PARENT_CHECK_S + 5
+        while any(_alive(p) for p in workers) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not [p for p in workers if _alive(p)], "generator workers outlived their killed parent"
+    finally:
+        proc.kill()
+
+
+def test_a_command_started_with_ends_with_parent_ends_with_it():
+    parent = textwrap.dedent("""
+        import subprocess, sys, time
+        from arborsplat_ti.process import ends_with_parent
+
+        child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(600)"], preexec_fn=ends_with_parent)
+        print(child.pid, flush=True)
+        time.sleep(600)
+    """)
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    proc = subprocess.Popen([sys.executable, "-c", parent], cwd=repo, stdout=subprocess.PIPE, text=True)
+    try:
+        child = int(proc.stdout.readline())
+        assert _alive(child)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+        deadline = time.monotonic() + 10
+        while _alive(child) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not _alive(child), "the command outlived its killed parent"
+    finally:
+        proc.kill()

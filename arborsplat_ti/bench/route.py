@@ -32,6 +32,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from ..process import ends_with_parent
 from ..run import RunError
 
 FRAMES_PER_M = 10          # 10 Hz camera at 1 m/s
@@ -101,7 +102,7 @@ def _map(seq: Path, run: Path, overrides: list[str]) -> dict:
     t0 = time.perf_counter()
     hwm = tree = 0
     with tempfile.TemporaryFile("w+") as err:         # a file, not a pipe: a full pipe would stall it
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, text=True)
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, text=True, preexec_fn=ends_with_parent)
         while proc.poll() is None:
             h, t = _tree_rss_kb(proc.pid)
             hwm, tree = max(hwm, h), max(tree, t)

@@ -38,6 +38,7 @@ from scipy.spatial.transform import Rotation
 from ..classes import CLASS_NAMES, IGNORE, NUM_CLASSES
 from ..data import formats as F
 from ..data.inventory_files import GROUND_TRUTH_DIR
+from ..process import exit_with_parent
 from . import camera as C
 from .layout import CAMERA_HZ, LEG_MIN_M, LIDAR_HZ, VAL_OFFSET_M, Layout, plan_layout
 from .lidar import LidarModel, LidarSimulator
@@ -308,7 +309,8 @@ class _Context(SimWorld):
 _WORKER: dict = {}
 
 
-def _worker_init(cfg: _Config, threads: int) -> None:
+def _worker_init(cfg: _Config, threads: int, parent_pid: int) -> None:
+    exit_with_parent(parent_pid)     # a killed generator leaves no worker rendering on
     cv2.setNumThreads(threads)
     _WORKER["ctx"] = _Context(cfg, threads)
     _WORKER["writer"] = _Writer()
@@ -424,7 +426,7 @@ def _simulate_in_workers(cfg: _Config, jobs: int, stats: dict[str, _Stats], bar)
     """_simulate in `jobs` spawned worker processes, the chunks in any order."""
     threads = max(1, len(os.sched_getaffinity(0)) // jobs)
     pool = ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"), initializer=_worker_init,
-                               initargs=(cfg, threads))
+                               initargs=(cfg, threads, os.getpid()))
     try:
         # the chunks are queued first; the workers build their scenes while this process
         # builds its own (for the scene truth, the poses and sequence.yaml)
