@@ -29,8 +29,8 @@ import logging
 import logging.handlers
 import multiprocessing as mp
 import os
-import signal
 import queue
+import signal
 import sys
 import threading
 import time
