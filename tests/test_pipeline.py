@@ -189,6 +189,9 @@ def test_realtime_replay_optimises_each_keyframe_until_the_next_is_due(sequence,
     steps = [r["steps"] for r in json.loads((out / "run.json").read_text())["train_views"]["records"]]
     assert len(steps) == m["n_keyframes_train"] == full_run[1]["n_keyframes_train"] and min(steps) >= 1
     assert m["steps_per_keyframe_median"] == float(np.median(steps))
+    train = m["timings"]["train"]       # lateness: counted in the replay, not in the fixed schedule
+    assert 0 <= train["keyframes_late"] <= len(steps) and train["late_s_max"] >= 0.0
+    assert full_run[1]["timings"]["train"]["keyframes_late"] is None
     # online, checkpoints come at most every ONLINE_CHECKPOINT_S, and one after the last keyframe
     assert RunOptions().checkpoint_interval_s == ONLINE_CHECKPOINT_S > 0
     assert RunOptions(steps_per_keyframe=STEPS).checkpoint_interval_s == 0.0

@@ -30,6 +30,11 @@ from ..types import Keyframe, SemanticTarget
 from .keyframe_source import TrackResult
 
 
+LATE_S = 0.05
+"""A keyframe begun more than this after its release is late [s] (the bookkeeping between two
+keyframes takes a few milliseconds)."""
+
+
 @dataclass
 class MappedKeyframe:
     """A training keyframe as the mapper left it."""
@@ -77,11 +82,13 @@ class RunJournal:
         self.label_scores: dict[str, LabelScore] = {}
         self.timings: dict[str, dict] = {}
         self._keyframe_s: list[float] = []
+        self._late_s: list[float] = []     # "until next": each mapped keyframe's start after its release [s]
         self._t_traversal = 0.0
 
     def start_traversal(self, name: str) -> None:
         self.tracks[name] = Track()
         self._keyframe_s = []
+        self._late_s = []
         self._t_traversal = time.perf_counter()
 
     def pose(self, kf: Keyframe) -> None:
@@ -119,6 +126,10 @@ class RunJournal:
         rec.log_scan(kf.stamp_ns, kf.T_world_robot @ trav.calibration.T_robot_lidar, scan.points)
         rec.log_trajectory(kf.stamp_ns, kf.traversal, np.array([p[:3, 3] for p in self.tracks[kf.traversal].poses]))
 
+    def late(self, seconds: float) -> None:
+        """A mapped keyframe began `seconds` after the replay released it (< 0: before)."""
+        self._late_s.append(seconds)
+
     def report(self, kf: Keyframe, result: KeyframeResult | None, t_kf: float, fusion_pending: int) -> None:
         seconds = time.perf_counter() - t_kf
         self._keyframe_s.append(seconds)
@@ -140,6 +151,10 @@ class RunJournal:
                                                     if label_seconds else None),
             "keyframe_s_median": round(statistics.median(self._keyframe_s), 4) if self._keyframe_s else None,
             "replayed_keyframes": replayed,
+            # "until next": keyframes whose processing began over LATE_S after the replay released
+            # them, and the latest start
+            "keyframes_late": sum(s > LATE_S for s in self._late_s) if self._late_s else None,
+            "late_s_max": round(max(self._late_s), 3) if self._late_s else None,
             "scans_predicted": odometry.predicted,
             # settings in use, registered / predicted / degenerate / not deskewed scans
             "odometry": odometry.summary,

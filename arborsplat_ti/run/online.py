@@ -347,6 +347,8 @@ class OnlineRun:
         if self.opts.steps_per_keyframe is None:     # until the next keyframe is due in the replay
             known = self.journal.tracks["train"].stamps_ns + [p.stamp_ns for p in upcoming]
             stopper = release_schedule(known, self.opts.speed)(kf.index, t_start)
+            # how long after the replay released it the keyframe's processing began
+            self.journal.late(t_kf - (t_start + (kf.stamp_ns - known[0]) / 1e9 / self.opts.speed))
         result = self.mapper.process_keyframe(view, stopper)
         ssim = self.score.add(result, view, time.perf_counter() - t_kf)
         return MappedKeyframe(result, view, ssim)
