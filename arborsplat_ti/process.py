@@ -127,6 +127,21 @@ class WorkerProcess:
             if logger.isEnabledFor(record.levelno):
                 logger.handle(record)
 
+    def expect(self, timeout_s: float, lost: Callable[[str], Exception], what: str) -> tuple[str, Any] | None:
+        """`receive(timeout_s)`, raising `lost("<what> died (exit code N)")` when nothing came and
+        the child is gone."""
+        message = self.receive(timeout_s)
+        if message is None and not self.alive:
+            raise lost(f"{what} died (exit code {self.exitcode})")
+        return message
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        """End a child that stops on a None message: send it, wait up to `timeout_s`, then terminate."""
+        if self.alive:
+            self.send(None)
+            self.join(timeout_s)
+        self.terminate()
+
     def abandon_input(self) -> None:
         """The child reads no more: stop the input queue's feeder thread from waiting (at exit)
         to flush messages into a pipe nobody empties."""

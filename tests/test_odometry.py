@@ -576,7 +576,7 @@ def test_the_odometry_process_gives_the_keyframes_sweeps_and_track_of_odometry_i
             timed = {"ms_per_scan"}
             assert {k: v for k, v in result.summary.items() if k not in timed} == \
                 {k: v for k, v in track.summary.items() if k not in timed}
-            assert result.predicted == track.predicted == 0 and len(result.seconds) == len(track.seconds)
+            assert result.summary["predicted"] == track.summary["predicted"] == 0
             # the next traversal on the same process, cut short
             assert [k.index for k in worker.keyframes(val, max_keyframes=2)] == [0, 1]
             assert 0 < len(worker.result().scan_stamps_ns) < len(track.scan_stamps_ns)

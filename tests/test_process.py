@@ -55,6 +55,17 @@ def _alive(pid: int) -> bool:
         return False
 
 
+def _kill_and_find_survivors(parent: subprocess.Popen, pids: list[int]) -> list[int]:
+    """SIGKILL `parent`, then give its children time to see it gone (the watchdog's period, and
+    the kernel's death signal); the ones still alive."""
+    parent.send_signal(signal.SIGKILL)
+    parent.wait(timeout=10)
+    deadline = time.monotonic() + 10 * PARENT_CHECK_S + 5
+    while any(_alive(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return [p for p in pids if _alive(p)]
+
+
 def test_children_and_the_resource_tracker_exit_when_the_parent_is_killed():
     parent = textwrap.dedent("""
         import time
@@ -77,12 +88,7 @@ def test_children_and_the_resource_tracker_exit_when_the_parent_is_killed():
     try:
         pids = [int(p) for p in proc.stdout.readline().split()]
         assert len(pids) == 3 and all(_alive(p) for p in pids)
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=10)
-        deadline = time.monotonic() + 10 * PARENT_CHECK_S + 5
-        while any(_alive(p) for p in pids) and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert not [p for p in pids if _alive(p)], "processes outlived their killed parent"
+        assert not _kill_and_find_survivors(proc, pids), "processes outlived their killed parent"
     finally:
         proc.kill()
 
@@ -144,12 +150,7 @@ def test_the_generators_workers_exit_when_it_is_killed(tmp_path):
             time.sleep(0.2)
         workers = _children(proc.pid)
         assert len(workers) >= 3 and all(_alive(p) for p in workers)   # two workers, the resource tracker
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=10)
-        deadline = time.monotonic() + 10 * PARENT_CHECK_S + 5
-        while any(_alive(p) for p in workers) and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert not [p for p in workers if _alive(p)], "generator workers outlived their killed parent"
+        assert not _kill_and_find_survivors(proc, workers), "generator workers outlived their killed parent"
     finally:
         proc.kill()
 
@@ -168,11 +169,6 @@ def test_a_command_started_with_ends_with_parent_ends_with_it():
     try:
         child = int(proc.stdout.readline())
         assert _alive(child)
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=10)
-        deadline = time.monotonic() + 10
-        while _alive(child) and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert not _alive(child), "the command outlived its killed parent"
+        assert not _kill_and_find_survivors(proc, [child]), "the command outlived its killed parent"
     finally:
         proc.kill()

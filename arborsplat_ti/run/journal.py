@@ -128,7 +128,7 @@ class RunJournal:
 
     def late(self, seconds: float) -> None:
         """A mapped keyframe began `seconds` after the replay released it (< 0: before)."""
-        self._late_s.append(seconds)
+        self._late_s.append(float(seconds))
 
     def report(self, kf: Keyframe, result: KeyframeResult | None, t_kf: float, fusion_pending: int) -> None:
         seconds = time.perf_counter() - t_kf
@@ -141,12 +141,13 @@ class RunJournal:
         track = self.tracks[trav.name]
         track.scan_stamps_ns = odometry.scan_stamps_ns
         track.scan_poses = odometry.scan_poses
+        summary = odometry.summary or {}
         wall = time.perf_counter() - self._t_traversal
         timing = {
             "sensor_s": round((trav.scan_files[-1][0] - trav.scan_files[0][0]) / 1e9, 3),
             "wall_s": round(wall, 3),
-            "odometry_ms_per_scan": (round(1e3 * float(np.mean(odometry.seconds)), 3)
-                                     if len(odometry.seconds) else None),
+            "odometry_ms_per_scan": (round(summary["ms_per_scan"], 3)
+                                     if summary.get("ms_per_scan") is not None else None),
             "segmentation_ms_per_keyframe_median": (round(1e3 * statistics.median(label_seconds), 3)
                                                     if label_seconds else None),
             "keyframe_s_median": round(statistics.median(self._keyframe_s), 4) if self._keyframe_s else None,
@@ -155,7 +156,7 @@ class RunJournal:
             # them, and the latest start
             "keyframes_late": sum(s > LATE_S for s in self._late_s) if self._late_s else None,
             "late_s_max": round(max(self._late_s), 3) if self._late_s else None,
-            "scans_predicted": odometry.predicted,
+            "scans_predicted": summary.get("predicted", 0),
             # settings in use, registered / predicted / degenerate / not deskewed scans
             "odometry": odometry.summary,
         }

@@ -37,9 +37,7 @@ class TrackResult:
 
     scan_stamps_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # (S,) pose instants
     scan_poses: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))      # (S, 4, 4) T_world_robot
-    seconds: np.ndarray = field(default_factory=lambda: np.zeros(0))                 # (S,) registration wall time
-    predicted: int = 0                  # scans whose pose was predicted (bad or degenerate)
-    summary: dict | None = None         # `LidarOdometry.summary()`; None with ground-truth poses
+    summary: dict | None = None         # `LidarOdometry.summary()` (counts, ms per scan); None with ground-truth poses
     events: list[tuple[int, str]] = field(default_factory=list)   # (scan stamp, what) of scans not registered
 
 
@@ -72,7 +70,6 @@ class KeyframeSource:
         anchor = np.eye(4) if self.T_world_odom is None else self.T_world_odom
         return TrackResult(np.array([s.stamp_ns for s in scans], np.int64),
                            np.array([anchor @ s.T_world_robot for s in scans]).reshape(-1, 4, 4),
-                           np.array([s.seconds for s in scans]), sum(s.status == "predicted" for s in scans),
                            self.odometry.summary(), list(self.odometry.events))
 
     def __iter__(self) -> Iterator[Keyframe]:

@@ -105,10 +105,8 @@ class LabelWorker:
 
     def _receive(self) -> None:
         """One message from the child, if one comes within _POLL_S."""
-        message = self._proc.receive(_POLL_S)
+        message = self._proc.expect(_POLL_S, LabelWorkerError, "segmentation process")
         if message is None:
-            if not self._proc.alive:
-                raise LabelWorkerError(f"segmentation process died (exit code {self._proc.exitcode})")
             return
         kind, payload = message
         if kind == "ready":
@@ -127,7 +125,4 @@ class LabelWorker:
             self.seconds.setdefault(name, []).append(seconds)
 
     def close(self) -> None:
-        if self._proc.alive:
-            self._proc.send(None)
-            self._proc.join(10)
-        self._proc.terminate()
+        self._proc.stop()

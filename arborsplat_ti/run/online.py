@@ -121,11 +121,17 @@ class RunOptions:
         return self
 
 
+def release_times(stamps_ns: list[int], speed: float) -> np.ndarray:
+    """(K,) [s] when the replay releases each keyframe after the traversal's clock starts:
+    (stamp_k - stamp_0) / speed."""
+    return (np.asarray(stamps_ns, np.int64) - stamps_ns[0]) / 1e9 / speed
+
+
 def release_schedule(stamps_ns: list[int], speed: float) -> Callable[[int, float], Callable[[], bool]]:
-    """The "until next" schedule in replay: keyframe k+1 is released (stamp_{k+1} - stamp_0) / speed
-    seconds after the traversal starts; the last keyframe gets the median keyframe interval.
+    """The "until next" schedule in replay: keyframe k is optimised until keyframe k+1 is released
+    (`release_times`); the last keyframe gets the median keyframe interval.
     Returns `stopper(k, t_start)` -> the `should_stop` callable for keyframe k."""
-    rel = (np.asarray(stamps_ns, np.int64) - stamps_ns[0]) / 1e9 / speed
+    rel = release_times(stamps_ns, speed)
     gap = float(np.median(np.diff(rel))) if len(rel) > 1 else 1.0 / speed
     nxt = np.append(rel[1:], rel[-1] + gap)
 
@@ -348,7 +354,7 @@ class OnlineRun:
             known = self.journal.tracks["train"].stamps_ns + [p.stamp_ns for p in upcoming]
             stopper = release_schedule(known, self.opts.speed)(kf.index, t_start)
             # how long after the replay released it the keyframe's processing began
-            self.journal.late(t_kf - (t_start + (kf.stamp_ns - known[0]) / 1e9 / self.opts.speed))
+            self.journal.late(t_kf - t_start - release_times(known, self.opts.speed)[kf.index])
         result = self.mapper.process_keyframe(view, stopper)
         ssim = self.score.add(result, view, time.perf_counter() - t_kf)
         return MappedKeyframe(result, view, ssim)

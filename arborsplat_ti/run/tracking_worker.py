@@ -77,11 +77,11 @@ def _tracking_main(in_q, out_q, root: str, poses: str, odometry: OdometryConfig,
             last = None
             for kf in stream:
                 # the last keyframe's sweep, with the track as it stands now that this one is posed
-                sweep = None if last is None or not lidar else (last, source.lidar_world(last.stamp_ns))
+                sweep = source.lidar_world(last.stamp_ns) if last is not None and lidar else None
                 if not send(("keyframe", (kf.index, kf.stamp_ns, kf.T_world_robot, kf.T_world_robot_gt))):
                     return
                 if sweep is not None:
-                    out_q.put(("lidar", (sweep[0].index, sweep[1])))
+                    out_q.put(("lidar", (last.index, sweep)))
                 last = kf
             if last is not None and lidar:
                 out_q.put(("lidar", (last.index, source.lidar_world(last.stamp_ns))))
@@ -139,10 +139,8 @@ class TrackingWorker:
         return self._result
 
     def _receive(self) -> None:
-        message = self._proc.receive(_POLL_S)
+        message = self._proc.expect(_POLL_S, TrackingWorkerError, "odometry process")
         if message is None:
-            if not self._proc.alive:
-                raise TrackingWorkerError(f"odometry process died (exit code {self._proc.exitcode})")
             return
         kind, payload = message
         if kind == "ready":
@@ -159,7 +157,4 @@ class TrackingWorker:
             raise TrackingWorkerError(f"odometry process failed: {payload}")
 
     def close(self) -> None:
-        if self._proc.alive:
-            self._proc.send(None)
-            self._proc.join(10)
-        self._proc.terminate()
+        self._proc.stop()
