@@ -376,6 +376,34 @@ def test_losses_match_their_definitions():
                         rel_tol=1e-5)
 
 
+def _ssim_2d(img, ref, window2d):
+    """SSIM with the 2-D window as one k x k convolution per moment (INRIA 3DGS's form)."""
+    c, pad = img.shape[-1], window2d.shape[-1] // 2
+    x, y = img.permute(2, 0, 1)[None], ref.permute(2, 0, 1)[None]
+    w = window2d[None, None].expand(c, 1, *window2d.shape)
+    blur = lambda t: torch.nn.functional.conv2d(t, w, padding=pad, groups=c)  # noqa: E731
+    mu_x, mu_y = blur(x), blur(y)
+    sxx, syy, sxy = blur(x * x) - mu_x ** 2, blur(y * y) - mu_y ** 2, blur(x * y) - mu_x * mu_y
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    return (((2 * mu_x * mu_y + c1) * (2 * sxy + c2)) / ((mu_x ** 2 + mu_y ** 2 + c1) * (sxx + syy + c2))).mean()
+
+
+def test_separable_ssim_equals_the_2d_window_with_its_gradient():
+    from arborsplat_ti.mapping.losses import gaussian_window, ssim
+    g = torch.Generator().manual_seed(3)
+    img = torch.rand(37, 53, 3, generator=g, requires_grad=True)
+    ref = (img.detach() + 0.2 * torch.rand(37, 53, 3, generator=g)).clamp(0, 1)
+    k = gaussian_window(11, 1.5)
+    assert k.shape == (11,) and math.isclose(float(k.sum()), 1.0, rel_tol=1e-6)
+    fast = ssim(img, ref, k)
+    (grad_fast,) = torch.autograd.grad(fast, img)
+    slow = _ssim_2d(img, ref, k[:, None] * k[None, :])
+    (grad_slow,) = torch.autograd.grad(slow, img)
+    assert 0.3 < float(slow) < 0.99
+    assert math.isclose(float(fast), float(slow), rel_tol=1e-6)
+    assert float((grad_fast - grad_slow).abs().max()) <= 1e-4 * float(grad_slow.abs().max())
+
+
 # --------------------------------------------------------------------------------------------
 # Generated sequence
 # --------------------------------------------------------------------------------------------
