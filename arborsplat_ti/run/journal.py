@@ -127,7 +127,7 @@ class RunJournal:
         rec.log_trajectory(kf.stamp_ns, kf.traversal, np.array([p[:3, 3] for p in self.tracks[kf.traversal].poses]))
 
     def late(self, seconds: float) -> None:
-        """A mapped keyframe began `seconds` after the replay released it (< 0: before)."""
+        """A mapped keyframe began `seconds` after the replay released it."""
         self._late_s.append(float(seconds))
 
     def report(self, kf: Keyframe, result: KeyframeResult | None, t_kf: float, fusion_pending: int) -> None:

@@ -12,10 +12,11 @@ Per traversal (training first, then validation), keyframe by keyframe:
 5-7. the mapper on training keyframes only (`Mapper.process_keyframe`): either
      `steps_per_keyframe` steps (the deterministic schedule: the work does not depend on the
      machine's speed) or until the next keyframe is due in a replay of the keyframe stamps at
-     `speed` x real time ("until next"; the replay's clock starts when the first keyframe is
-     posed, with the segmenter loaded and the mapper's kernels compiled, as a robot starts its
-     drive with the system up). Validation keyframes are never optimised; the evaluation renders
-     them from the final map.
+     `speed` x real time ("until next", `ReplayClock`: a keyframe is begun once it is released,
+     and its steps leave time for its bookkeeping before the next one's release; the replay's
+     clock starts when the first keyframe is begun, with the segmenter loaded and the mapper's
+     kernels compiled, as a robot starts its drive with the system up). Validation keyframes are
+     never optimised; the evaluation renders them from the final map.
 Then the outputs are written and the run folder is scored (`evaluation.run_metrics`).
 
 Stages: `RunOptions.stages` says which of track, label, fuse, map run; the offline studies are
@@ -70,6 +71,7 @@ from .checkpoint import Checkpointer
 from .folder import RunFolder, sequence_fingerprint
 from .journal import MappedKeyframe, Progress, RunJournal
 from .label_worker import LabelWorker
+from .replay_clock import ReplayClock
 from .tracking_worker import TrackingWorker
 
 log = logging.getLogger(__name__)
@@ -121,26 +123,6 @@ class RunOptions:
         return self
 
 
-def release_times(stamps_ns: list[int], speed: float) -> np.ndarray:
-    """(K,) [s] when the replay releases each keyframe after the traversal's clock starts:
-    (stamp_k - stamp_0) / speed."""
-    return (np.asarray(stamps_ns, np.int64) - stamps_ns[0]) / 1e9 / speed
-
-
-def release_schedule(stamps_ns: list[int], speed: float) -> Callable[[int, float], Callable[[], bool]]:
-    """The "until next" schedule in replay: keyframe k is optimised until keyframe k+1 is released
-    (`release_times`); the last keyframe gets the median keyframe interval.
-    Returns `stopper(k, t_start)` -> the `should_stop` callable for keyframe k."""
-    rel = release_times(stamps_ns, speed)
-    gap = float(np.median(np.diff(rel))) if len(rel) > 1 else 1.0 / speed
-    nxt = np.append(rel[1:], rel[-1] + gap)
-
-    def stopper(k: int, t_start: float) -> Callable[[], bool]:
-        deadline = t_start + float(nxt[k])
-        return lambda: time.perf_counter() >= deadline
-    return stopper
-
-
 class OnlineRun:
     """One run over a sequence (see the module docstring); `run()` returns the metrics."""
 
@@ -166,6 +148,7 @@ class OnlineRun:
         self.done = 0                  # training keyframes mapped (this run and the ones it resumes)
         self.wall_before = 0.0         # wall time of the runs before this one (resume) [s]
         self.journal: RunJournal | None = None
+        self.clock: ReplayClock | None = None   # "until next": the training traversal's replay
         self.final_pass: dict | None = None
 
     def _live_mono_depth(self) -> str | None:
@@ -284,23 +267,25 @@ class OnlineRun:
     def _run_traversal(self, trav: Traversal) -> None:
         stream = self.tracker.keyframes(trav, self.opts.max_keyframes if trav.name == "train" else None,
                                         lidar=self._wants_lidar(trav))
-        upcoming: deque[Keyframe] = deque()    # released and sent to labelling, not yet processed
+        upcoming: deque[Keyframe] = deque()    # posed and sent to labelling, not yet processed
+        online = self.opts.steps_per_keyframe is None and trav.name == "train" and self.mapper is not None
+        self.clock = ReplayClock(self.opts.speed) if online else None
         self.tracker.wait_ready()              # the workers are up (the segmenter loaded)
         if self.labels is not None:
             self.labels.wait_ready()
         self.journal.start_traversal(trav.name)
-        self._release(stream, upcoming)        # the first keyframe posed: the replay's clock starts
-        t_start = time.perf_counter()
+        self._pose_next(stream, upcoming)
         if not upcoming:
             why = "too short, or no camera frame within the LiDAR track"
             if trav.name == "train":
                 raise RunError(f"{trav.root}: no keyframe in the training traversal ({why})")
             log.warning("%s: no keyframe in the %s traversal (%s): its metrics are null", trav.root, trav.name, why)
         while upcoming:
-            t_kf = time.perf_counter()
             kf = upcoming.popleft()
-            self._release(stream, upcoming)    # odometry runs ahead while kf is labelled
-            self._keyframe(kf, trav, upcoming, t_start, t_kf)
+            self._pose_next(stream, upcoming)    # odometry runs ahead while kf is labelled
+            self._keyframe(kf, trav, self._begin(kf))
+            if self.clock is not None:
+                self.clock.finished()
         if trav.name == "train" and self.mapper is not None:
             self.final_pass = self.mapper.final_pass()     # --refine-steps N (none by default)
             self._checkpoint(final=True)
@@ -309,16 +294,27 @@ class OnlineRun:
                                    None if self.labels is None else self.labels.seconds.get(trav.name),
                                    self.start if trav.name == "train" else 0)
 
-    def _release(self, stream: Iterator[Keyframe], upcoming: deque[Keyframe]) -> None:
+    def _pose_next(self, stream: Iterator[Keyframe], upcoming: deque[Keyframe]) -> None:
         kf = next(stream, None)
         if kf is None:
             return
         if self.labels is not None:
             self.labels.submit(kf)
+        if self.clock is not None:
+            self.clock.posed(kf.stamp_ns)
         upcoming.append(kf)
 
-    def _keyframe(self, kf: Keyframe, trav: Traversal, upcoming: deque[Keyframe], t_start: float,
-                  t_kf: float) -> None:
+    def _begin(self, kf: Keyframe) -> float:
+        """When keyframe kf is begun [s, perf_counter]: with the "until next" schedule, once the
+        replay has released it (its lateness to the journal); keyframes a resumed run replays at
+        once."""
+        if self.clock is None or kf.index < self.start:
+            return time.perf_counter()
+        t_kf = self.clock.wait_for(kf.index)
+        self.journal.late(t_kf - self.clock.release(kf.index))
+        return t_kf
+
+    def _keyframe(self, kf: Keyframe, trav: Traversal, t_kf: float) -> None:
         """One keyframe through Fig. 1: pose, labels, fusion, map."""
         self.journal.pose(kf)                                               # 1-2. its pose
         target = self.labels.get(kf) if self.labels is not None else None  # 3-4. segmenter + height prior
@@ -333,7 +329,7 @@ class OnlineRun:
             self.fusion.poll()
         mapped = None
         if maps:
-            mapped = self._map(kf, target, lidar, upcoming, t_start, t_kf)  # 5-7. active set, seed, optimise
+            mapped = self._map(kf, target, lidar, t_kf)                     # 5-7. active set, seed, optimise
             self.done = kf.index + 1
             self._checkpoint()
         if not replayed:
@@ -343,19 +339,13 @@ class OnlineRun:
             self.journal.report(kf, None, t_kf, self.fusion.pending if self.fusion is not None else 0)
         kf.frame.release()
 
-    def _map(self, kf: Keyframe, target: SemanticTarget | None, lidar, upcoming: deque[Keyframe],
-             t_start: float, t_kf: float) -> MappedKeyframe:
+    def _map(self, kf: Keyframe, target: SemanticTarget | None, lidar, t_kf: float) -> MappedKeyframe:
         """lidar: (L, 3) the keyframe's deskewed sweep in the world, or None."""
         mcfg = self.cfg.mapper
         view = prepare_view(kf.frame, kf.T_world_cam, target, mcfg, self.mapper.device,
                             lidar if mcfg.lidar_points else None)
-        stopper = None
-        if self.opts.steps_per_keyframe is None:     # until the next keyframe is due in the replay
-            known = self.journal.tracks["train"].stamps_ns + [p.stamp_ns for p in upcoming]
-            stopper = release_schedule(known, self.opts.speed)(kf.index, t_start)
-            # how long after the replay released it the keyframe's processing began
-            self.journal.late(t_kf - t_start - release_times(known, self.opts.speed)[kf.index])
-        result = self.mapper.process_keyframe(view, stopper)
+        # fixed steps, or until the next keyframe is due in the replay
+        result = self.mapper.process_keyframe(view, None if self.clock is None else self.clock.stopper(kf.index))
         ssim = self.score.add(result, view, time.perf_counter() - t_kf)
         return MappedKeyframe(result, view, ssim)
 
