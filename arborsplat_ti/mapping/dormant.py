@@ -118,14 +118,15 @@ class DormantSet:
         if not len(rows):
             return
         cv = self.cell_voxels
-        cells = torch.div(voxel_indices(rows.fields["means"], self.voxel_size_m)[:, :2].long(), cv, rounding_mode="floor")
+        vox = voxel_indices(rows.fields["means"], self.voxel_size_m)
+        cells = torch.div(vox[:, :2], cv, rounding_mode="floor")
         _, cell_of = torch.unique(cell_keys(cells), return_inverse=True)     # cells in (x, y) order
         at = {self._cell(b): k for k, b in enumerate(self.blocks)}
         at.pop(None, None)
         groups = torch.split(torch.argsort(cell_of, stable=True), torch.bincount(cell_of).tolist())
         for index in groups:
             cell = tuple(cells[index[0]].tolist())
-            block = self._block(rows.select(index), keys[index])
+            block = self._block(rows.select(index), keys[index], vox[index])
             if cell in at:
                 self.blocks[at[cell]] = self._joined(self.blocks[at[cell]], block)
             else:
@@ -161,40 +162,42 @@ class DormantSet:
         return c_lo if c_lo == c_hi else None
 
     def take_returning(self, regions: list[Region],
-                       returns: Callable[[Rows, torch.Tensor, set[str]], torch.Tensor]) -> tuple[list[Rows], int]:
-        """Remove the rows coming back to the optimizer: in each block that one of `regions` may
-        hold, `returns(rows, keys, names of those regions)` gives an (n,) bool mask of them.
-        Returns (the returning rows in block order, the number of blocks tested)."""
+                       returns: Callable[[list[Rows], list[torch.Tensor], list[set[str]]], list[torch.Tensor]]
+                       ) -> tuple[list[Rows], int]:
+        """Remove the rows coming back to the optimizer: for the blocks that one of `regions` may
+        hold, `returns(rows, keys, names of the regions met)` (one list entry per block, all in
+        one call, so that its tests run once over all of them) gives an (n,) bool mask of each
+        block's returning rows. Returns (the returning rows in block order, the number of blocks
+        tested)."""
         self.activations += 1
-        returning, kept, tested = [], [], 0
         lo = np.array([b.lo for b in self.blocks]).reshape(-1, 3)
         hi = np.array([b.hi for b in self.blocks]).reshape(-1, 3)
         max_scale_m = np.array([b.max_scale_m for b in self.blocks], np.float64)
         held = [(name, may_hold(lo, hi, max_scale_m)) for name, may_hold in regions]
-        for k, b in enumerate(self.blocks):
-            met = {name for name, mask in held if mask[k]}
-            if not met:
-                kept.append(b)
-                continue
-            tested += 1
-            # a block a keyframe meets stays in RAM (read from its file once, not at every keyframe
-            # that meets it); the budget spills the blocks met longest ago, and a block that keeps
-            # its file is spilled again for free
+        met = [{name for name, mask in held if mask[k]} for k in range(len(self.blocks))]
+        tested = [b for b, m in zip(self.blocks, met) if m]
+        # a block a keyframe meets stays in RAM (read from its file once, not at every keyframe
+        # that meets it); the budget spills the blocks met longest ago, and a block that keeps
+        # its file is spilled again for free
+        for b in tested:
             b.rows, b.keys = self._rows_of(b)
-            rows, keys = b.rows, b.keys
-            back = returns(rows, keys, met)
-            if not back.any():
-                b.last_met = self.activations
+        backs = iter(returns([b.rows for b in tested], [b.keys for b in tested], [m for m in met if m]) if tested else [])
+        returning, kept = [], []
+        for b, m in zip(self.blocks, met):
+            back = next(backs) if m else None
+            if back is None or not back.any():
+                if m:
+                    b.last_met = self.activations
                 kept.append(b)
                 continue
-            returning.append(rows.select(back))
+            returning.append(b.rows.select(back))
             if not back.all():                   # the rest: a new block in RAM (it is near the robot),
                 rest = ~back                       # within the old one's box
-                kept.append(DormantBlock(int(rest.sum()), b.lo, b.hi, b.max_scale_m, rows.select(rest), keys[rest],
+                kept.append(DormantBlock(int(rest.sum()), b.lo, b.hi, b.max_scale_m, b.rows.select(rest), b.keys[rest],
                                          last_met=self.activations))
         self.blocks = kept
         self._spill_past_budget()
-        return returning, tested
+        return returning, len(tested)
 
     def rows_near(self, lo_m: np.ndarray, hi_m: np.ndarray, reach_per_scale: float) -> Iterator[Rows]:
         """Rows of every block that may reach into the world box [lo_m, hi_m] (3,) [m]: its means'
@@ -211,8 +214,8 @@ class DormantSet:
             yield self._rows_of(b)[0]
 
     # ------------------------------------------------------------------------------------------
-    def _block(self, rows: Rows, keys: torch.Tensor) -> DormantBlock:
-        vox = voxel_indices(rows.fields["means"], self.voxel_size_m)
+    def _block(self, rows: Rows, keys: torch.Tensor, vox: torch.Tensor) -> DormantBlock:
+        """A new block in RAM of `rows`, their (n,) voxel keys and (n, 3) voxel indices."""
         scale = float(torch.exp(rows.fields["log_scales"].max()))
         return DormantBlock(len(rows), vox.min(0).values.numpy(), vox.max(0).values.numpy(), scale, rows, keys,
                             last_met=self.activations)

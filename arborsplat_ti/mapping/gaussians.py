@@ -40,7 +40,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
-from kernels.voxel_hash import VoxelHashTable, voxel_indices, voxel_keys
+from kernels.voxel_hash import VoxelHashTable, pack_keys, voxel_indices, voxel_keys
 
 from ..classes import NUM_CLASSES
 from .dormant import DormantSet
@@ -221,8 +221,8 @@ class GaussianStore:
         vs = self.voxel_size_m
         pts = points_world.to(self.device, torch.float32)
         stats = SwapStats()
-        pkeys = torch.unique(voxel_keys(pts, vs)) if pts.shape[0] else torch.zeros(0, dtype=torch.int64, device=self.device)
-        table = VoxelHashTable.from_keys(pkeys)
+        pvox = voxel_indices(pts, vs)                                  # (M, 3) the points' voxels
+        table = VoxelHashTable.from_keys(torch.unique(pack_keys(pvox)))
         rows = self.active_rows()
         akeys = voxel_keys(rows.fields["means"], vs)
         keep = table.contains(akeys)
@@ -235,7 +235,7 @@ class GaussianStore:
         # the block's largest reach)
         regions = []
         if pts.shape[0]:
-            regions.append(("points", self.dormant.near_voxels(voxel_indices(pts, vs).cpu().numpy())))
+            regions.append(("points", self.dormant.near_voxels(pvox.cpu().numpy())))
         if visible is not None:
             seen = visible.box_test()
 
@@ -244,11 +244,20 @@ class GaussianStore:
                 return seen(lo * vs - reach, (hi + 1) * vs + reach)
             regions.append(("view", in_view))
 
-        def returns(block_rows: Rows, block_keys: torch.Tensor, met: set[str]) -> torch.Tensor:
-            back = table.contains(block_keys) if "points" in met else torch.zeros(len(block_keys), dtype=torch.bool)
-            if "view" in met:
-                back |= visible.contains(block_rows.fields["means"], block_rows.reach_m()).cpu()
-            return back
+        def returns(block_rows: list[Rows], block_keys: list[torch.Tensor], met: list[set[str]]) -> list[torch.Tensor]:
+            # one membership test and one visibility test over the rows of every block met
+            sizes = torch.tensor([len(k) for k in block_keys])
+            keys = torch.cat(block_keys)
+            back = torch.zeros(len(keys), dtype=torch.bool)
+            by_points = torch.repeat_interleave(torch.tensor(["points" in m for m in met]), sizes)
+            if by_points.any():
+                back[by_points] = table.contains(keys[by_points])
+            by_view = torch.repeat_interleave(torch.tensor(["view" in m for m in met]), sizes)
+            if by_view.any():
+                means = torch.cat([r.fields["means"] for r in block_rows])[by_view]
+                reach = torch.cat([r.reach_m() for r in block_rows])[by_view]
+                back[by_view] |= visible.contains(means, reach).cpu()
+            return list(torch.split(back, sizes.tolist()))
 
         returning, stats.blocks_tested = self.dormant.take_returning(regions, returns) if regions else ([], 0)
         stats.reactivated = sum(len(r) for r in returning)
