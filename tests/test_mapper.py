@@ -5,6 +5,7 @@ The learning and run tests use a small generated pear-harvesting sequence (40 fr
 two busy cores.
 """
 import dataclasses
+import io
 import json
 import math
 import time
@@ -25,6 +26,7 @@ from arborsplat_ti.mapping.losses import (LossBalancer, depth_loss, normalized_l
 from arborsplat_ti.mapping.map_io import load_checkpoint, read_map_ply
 from arborsplat_ti.mapping.refinement import DensifyStats, refine
 from arborsplat_ti.imaging import photometric_target
+from arborsplat_ti.mapping.rows import PackedRows, Rows
 from arborsplat_ti.mapping.views import VisibleSpace
 from arborsplat_ti.run import CheckpointMismatch, OnlineRun, RunOptions
 from arborsplat_ti.run.keyframe_source import KeyframeSource
@@ -39,7 +41,7 @@ LRS = {"means": 1e-3, "log_scales": 5e-3, "quats": 1e-3, "opacity_logits": 5e-2,
 # Store: active/dormant swap
 # --------------------------------------------------------------------------------------------
 def _grid_store(spill_dir=None, seed=0, n=6000):
-    """spill_dir: dormant blocks go there at once (a zero RAM budget)."""
+    """spill_dir: dormant blocks go there as soon as no keyframe meets them (a zero RAM budget)."""
     gen = torch.Generator().manual_seed(seed)
     store = GaussianStore(torch.device("cpu"), sh_degree=0, lrs=LRS, voxel_size_m=0.1, spill_dir=spill_dir,
                           dormant_ram_bytes=0)
@@ -78,7 +80,9 @@ def test_active_dormant_swap_is_lossless_and_exact(spilled, tmp_path):
     steps = store.adam_steps()
     rng = np.random.default_rng(1)
     # A sequence of "keyframes": points over a moving window, with a return to the first region.
-    windows = [(-1.5, 0.0), (-0.5, 1.0), (0.5, 1.5), (-1.5, -0.2), (-1.5, 1.5)]
+    # (the second leaves the x > 0 cells unmet: their blocks are spilled, and the third reads them)
+    windows = [(-1.5, 0.0), (-1.5, -0.2), (0.5, 1.5), (-0.5, 1.0), (-1.5, -0.2), (-1.5, 1.5)]
+    on_disk_only = []
     for lo, hi in windows:
         pts = np.column_stack([rng.uniform(lo, hi, 4000), rng.uniform(-1.5, 1.5, 4000),
                                rng.uniform(-1.5, 1.5, 4000)]).astype(np.float32)
@@ -100,16 +104,21 @@ def test_active_dormant_swap_is_lossless_and_exact(spilled, tmp_path):
         assert set(store.active_ids.tolist()) == want
         assert stats.kept + stats.reactivated == store.n_active
         assert store.n_active + store.n_dormant == len(before)
+        if spilled:   # over the zero budget only the blocks this keyframe met or made stay in RAM
+            latest = store.dormant.activations
+            assert all(b.rows is None or b.last_met == latest for b in store.dormant.blocks)
+            on_disk_only.append(sum(b.n for b in store.dormant.blocks if b.rows is None))
     assert stats.reactivated > 0 and len(store.dormant.blocks) >= 2
     if spilled:
-        assert store.dormant.ram_bytes() == 0 and store.dormant.disk_bytes() > 0
-        files = set((tmp_path / "dormant").glob("*.pt"))
-        assert len(files) > len(store.dormant.blocks)            # replaced blocks' files stay ...
+        assert max(on_disk_only) > 0
+        held = {b.file for b in store.dormant.blocks if b.file is not None}
+        files = {p.name for p in (tmp_path / "dormant").glob("*.pt")}
+        assert len(files) > len(held)                             # replaced blocks' files stay ...
         store.dormant.commit()                                    # ... until a checkpoint holds the new ones
-        assert {p.name for p in (tmp_path / "dormant").glob("*.pt")} == {b.file for b in store.dormant.blocks}
+        assert {p.name for p in (tmp_path / "dormant").glob("*.pt")} == held
 
 
-def test_a_spilled_block_a_keyframe_meets_is_read_once_and_stays_in_ram(tmp_path, monkeypatch):
+def test_a_spilled_block_keyframes_meet_is_read_once_and_stays_in_ram_while_they_meet_it(tmp_path, monkeypatch):
     from arborsplat_ti.mapping.dormant import DormantSet
 
     rows = _grid_store(n=500).all_rows()
@@ -118,19 +127,41 @@ def test_a_spilled_block_a_keyframe_meets_is_read_once_and_stays_in_ram(tmp_path
     dormant.add(rows, torch.arange(len(rows)))
     (block,) = dormant.blocks
     assert block.rows is None and block.file is not None             # spilled at once
-    dormant.ram_budget_bytes = float("inf")                          # room for it now
     reads = []
     real_load = torch.load
     monkeypatch.setattr(torch, "load", lambda *a, **k: reads.append(1) or real_load(*a, **k))
     everywhere = [("view", lambda lo, hi, max_scale_m: np.ones(len(lo), bool))]
-    for _ in range(3):                                               # three keyframes meet it, none take rows
+    for _ in range(3):            # three keyframes meet it, none take rows: over the budget, it stays
         back, tested = dormant.take_returning(everywhere, lambda r, k, met: torch.zeros(len(r), dtype=torch.bool))
         assert back == [] and tested == 1
     assert len(reads) == 1 and dormant.blocks[0].rows is not None
-    assert torch.equal(dormant.blocks[0].rows.ids, rows.ids)
-    dormant.ram_budget_bytes = 0                                     # over budget: dropped, its file kept
-    dormant.take_returning([], lambda r, k, met: None)
+    assert torch.equal(dormant.blocks[0].rows.unpack().ids, rows.ids)
+    dormant.take_returning([], lambda r, k, met: None)                # one that does not meet it: dropped, file kept
     assert dormant.blocks[0].rows is None and dormant.blocks[0].file == block.file
+
+
+def test_packed_rows_hold_every_field_and_moment_bit_for_bit():
+    """The dormant form: two matrices, unpacked into views equal to the rows packed, through a
+    selection, a join and a torch.save round trip (SH degree 1: a (K, 3) field)."""
+    gen = torch.Generator().manual_seed(3)
+    shapes = {"means": (3,), "opacity_logits": (), "sh_rest": (3, 3)}
+    fields = {k: torch.randn(10, *v, generator=gen) for k, v in shapes.items()}
+    rows = Rows(fields, {k: torch.randn_like(v) for k, v in fields.items()},
+                {k: torch.rand_like(v) for k, v in fields.items()}, torch.arange(100, 110))
+    keys = torch.arange(10) * 7
+    packed = PackedRows.pack(rows, keys)
+    assert packed.values.shape == (10, 3 * 13) and packed.index.shape == (10, 2)
+    pick = torch.tensor([7, 2, 5])
+    buffer = io.BytesIO()
+    torch.save(PackedRows.cat([packed, packed.select(pick)]).to_dict(), buffer)
+    buffer.seek(0)
+    back = PackedRows.from_dict(torch.load(buffer, weights_only=True))
+    want = Rows.cat([rows, rows.select(pick)])
+    got = back.unpack()
+    for group in ("fields", "exp_avg", "exp_avg_sq"):
+        for name, value in getattr(want, group).items():
+            assert torch.equal(getattr(got, group)[name], value), (group, name)
+    assert torch.equal(got.ids, want.ids) and torch.equal(back.keys, torch.cat([keys, keys[pick]]))
 
 
 def test_dormant_rows_join_the_block_of_their_cell_spilled_or_not(tmp_path):
@@ -147,9 +178,9 @@ def test_dormant_rows_join_the_block_of_their_cell_spilled_or_not(tmp_path):
         for index in parts:
             dormant.add(rows.select(index), index)
         assert len(dormant.blocks) == 2 and len(dormant) == 600
-        ids = [dormant._rows_of(b)[0].ids for b in dormant.blocks]
+        ids = [dormant._rows_of(b).unpack().ids for b in dormant.blocks]
         assert torch.equal(ids[0], rows.ids[:300]) and torch.equal(ids[1], rows.ids[300:])
-        assert torch.equal(dormant._rows_of(dormant.blocks[1])[1], torch.arange(300, 600))
+        assert torch.equal(dormant._rows_of(dormant.blocks[1]).keys, torch.arange(300, 600))
 
 
 def test_a_keyframes_points_meet_the_blocks_of_the_cells_they_touch():
@@ -243,8 +274,8 @@ def test_visible_space_activates_what_the_keyframe_sees():
     # -9 m, alone in its cell) is not tested, every block holding a seen point is
     store.activate(torch.zeros((0, 3)))                                # all dormant again
     blocks = store.dormant.blocks
-    holds_seen = [bool(space.contains(b.rows.fields["means"], b.rows.reach_m()).any()) for b in blocks]
-    outside = [b.rows.ids.tolist() == [6] for b in blocks]
+    holds_seen = [bool(space.contains(b.rows.unpack().fields["means"], b.rows.unpack().reach_m()).any()) for b in blocks]
+    outside = [b.rows.unpack().ids.tolist() == [6] for b in blocks]
     tested = store.activate(torch.zeros((0, 3)), space).blocks_tested
     assert any(outside) and sum(holds_seen) <= tested <= len(blocks) - 1
     shifted = VisibleSpace(torch.tensor([[1.0, 0, 0, -100], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]), K,

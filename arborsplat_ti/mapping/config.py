@@ -22,7 +22,8 @@ class MapperConfig:
                                          # per-step cost bounded on 2 cores
     dormant_ram_mb: float = 256.0        # dormant Gaussians kept in host RAM (256 B each with RGB
                                          # colour: 1 M); past it the blocks the robot met longest
-                                         # ago go to RUN_DIR/dormant/ (a long route's map on disk)
+                                         # ago go to RUN_DIR/dormant/ (a long route's map on disk),
+                                         # never those the latest keyframe met (its working set)
     max_point_depth_m: float = 20.0      # LiDAR returns beyond this depth are not used (= far_m)
     max_stereo_depth_m: float = 6.0      # stereo points beyond this depth are not used: the
                                          # generated stereo's median |error| is 0.07 m at 2-4 m,

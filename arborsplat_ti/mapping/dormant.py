@@ -2,8 +2,8 @@
 spilled to files beyond it, so a long route's map does not grow the process.
 
 A block is the dormant Gaussians (rows, Adam moments, ids) whose means lie in one `BLOCK_M` x
-`BLOCK_M` ground-plane cell of the voxel grid, with the 0.1 m voxel
-keys of their means, the voxel-index box of the means and the largest scale [m]. The box and the
+`BLOCK_M` ground-plane cell of the voxel grid, with the 0.1 m voxel keys of their means, packed
+in two matrices (`rows.PackedRows`), the voxel-index box of the means and the largest scale [m]. The box and the
 scale stay in RAM for every block (about 100 B a block); the rows of a spilled block live in
 SPILL_DIR/<token>-<n>.pt (torch.save, tensors only) and are read back only when a keyframe or a
 rendered view meets its box. Blocks are cells, not whole deactivations, because a deactivation
@@ -13,6 +13,10 @@ a keyframe's `Region`s (the cells its points touch, its frustum and depth) now p
 blocks that can hold what it takes back. Past `ram_budget_bytes` of in-RAM rows, the blocks a keyframe
 met longest ago are spilled first, so the region around the robot stays in RAM: a spilled block a
 keyframe meets is read back into RAM once and stays there while it is among the recently met.
+The blocks the latest keyframe met or made are never spilled, so the budget may be exceeded by
+that keyframe's working set (what its view meets, bounded by the view, not the route): where
+the budget was smaller than the working set, the blocks met longest ago were the very ones the
+next keyframe met again, and a 500 m route read back and rewrote 150-370 MB a keyframe.
 
 Files are immutable, and with a spill folder every block gets one, once: a checkpoint writes the
 files of blocks that have none yet and then names files only (so a checkpoint costs the active
@@ -39,7 +43,7 @@ import torch
 from kernels.voxel_hash import voxel_indices
 
 from ..data.formats import DatasetError, atomic_writer
-from .rows import Rows
+from .rows import PackedRows, Rows
 
 BLOCK_M = 4.0        # ground-plane cell of a block [m]: a few per keyframe view, ~1000 on a 500 m route
 
@@ -63,18 +67,14 @@ class DormantBlock:
                                    # that left the block may have set it, which only costs a test)
     hi: np.ndarray                 # (3,) int64 no smaller than any mean's
     max_scale_m: float             # at least the largest exp(log_scale) of any row: how far one reaches beyond the box
-    rows: Rows | None              # in RAM, or None when spilled
-    keys: torch.Tensor | None      # (n,) int64 voxel keys of the means (fixed while dormant), or None
+    rows: PackedRows | None        # rows and voxel keys of the means (fixed while dormant) in RAM,
+                                   # or None when spilled
     file: str | None = None        # its file in the spill folder, once written
-    last_met: int = 0              # activation count when a keyframe last met the block
+    last_met: int = 0              # activation count when a keyframe last met or made the block
 
     def nbytes(self) -> int:
         """Host bytes of the rows and keys (0 when spilled)."""
-        if self.rows is None:
-            return 0
-        r = self.rows
-        tensors = [*r.fields.values(), *r.exp_avg.values(), *r.exp_avg_sq.values(), r.ids, self.keys]
-        return sum(t.numel() * t.element_size() for t in tensors)
+        return 0 if self.rows is None else self.rows.nbytes()
 
 
 class DormantSet:
@@ -123,10 +123,11 @@ class DormantSet:
         _, cell_of = torch.unique(cell_keys(cells), return_inverse=True)     # cells in (x, y) order
         at = {self._cell(b): k for k, b in enumerate(self.blocks)}
         at.pop(None, None)
+        packed = PackedRows.pack(rows, keys)
         groups = torch.split(torch.argsort(cell_of, stable=True), torch.bincount(cell_of).tolist())
         for index in groups:
             cell = tuple(cells[index[0]].tolist())
-            block = self._block(rows.select(index), keys[index], vox[index])
+            block = self._block(packed.select(index), vox[index])
             if cell in at:
                 self.blocks[at[cell]] = self._joined(self.blocks[at[cell]], block)
             else:
@@ -180,8 +181,9 @@ class DormantSet:
         # that meets it); the budget spills the blocks met longest ago, and a block that keeps
         # its file is spilled again for free
         for b in tested:
-            b.rows, b.keys = self._rows_of(b)
-        backs = iter(returns([b.rows for b in tested], [b.keys for b in tested], [m for m in met if m]) if tested else [])
+            b.rows = self._rows_of(b)
+        backs = iter(returns([b.rows.unpack() for b in tested], [b.rows.keys for b in tested], [m for m in met if m])
+                     if tested else [])
         returning, kept = [], []
         for b, m in zip(self.blocks, met):
             back = next(backs) if m else None
@@ -190,10 +192,10 @@ class DormantSet:
                     b.last_met = self.activations
                 kept.append(b)
                 continue
-            returning.append(b.rows.select(back))
+            returning.append(b.rows.select(back).unpack())
             if not back.all():                   # the rest: a new block in RAM (it is near the robot),
                 rest = ~back                       # within the old one's box
-                kept.append(DormantBlock(int(rest.sum()), b.lo, b.hi, b.max_scale_m, b.rows.select(rest), b.keys[rest],
+                kept.append(DormantBlock(int(rest.sum()), b.lo, b.hi, b.max_scale_m, b.rows.select(rest),
                                          last_met=self.activations))
         self.blocks = kept
         self._spill_past_budget()
@@ -206,42 +208,44 @@ class DormantSet:
         for b in self.blocks:
             reach = reach_per_scale * b.max_scale_m
             if (b.hi * vs + vs + reach >= lo_m).all() and (b.lo * vs - reach <= hi_m).all():
-                yield self._rows_of(b)[0]
+                yield self._rows_of(b).unpack()
 
     def all_rows(self) -> Iterator[Rows]:
         """Every block's rows in block order (spilled ones read one at a time)."""
         for b in self.blocks:
-            yield self._rows_of(b)[0]
+            yield self._rows_of(b).unpack()
 
     # ------------------------------------------------------------------------------------------
-    def _block(self, rows: Rows, keys: torch.Tensor, vox: torch.Tensor) -> DormantBlock:
-        """A new block in RAM of `rows`, their (n,) voxel keys and (n, 3) voxel indices."""
-        scale = float(torch.exp(rows.fields["log_scales"].max()))
-        return DormantBlock(len(rows), vox.min(0).values.numpy(), vox.max(0).values.numpy(), scale, rows, keys,
+    def _block(self, rows: PackedRows, vox: torch.Tensor) -> DormantBlock:
+        """A new block in RAM of `rows` and their (n, 3) voxel indices."""
+        scale = float(torch.exp(rows.unpack().fields["log_scales"].max()))
+        return DormantBlock(len(rows), vox.min(0).values.numpy(), vox.max(0).values.numpy(), scale, rows,
                             last_met=self.activations)
 
     def _joined(self, a: DormantBlock, b: DormantBlock) -> DormantBlock:
         """A new block in RAM of a's rows (read back if spilled) then b's, within the union of
         their boxes (no pass over a's rows to box them again)."""
-        (a_rows, a_keys), (b_rows, b_keys) = self._rows_of(a), self._rows_of(b)
         return DormantBlock(a.n + b.n, np.minimum(a.lo, b.lo), np.maximum(a.hi, b.hi), max(a.max_scale_m, b.max_scale_m),
-                            Rows.cat([a_rows, b_rows]), torch.cat([a_keys, b_keys]), last_met=self.activations)
+                            PackedRows.cat([self._rows_of(a), self._rows_of(b)]), last_met=self.activations)
 
-    def _rows_of(self, b: DormantBlock) -> tuple[Rows, torch.Tensor]:
+    def _rows_of(self, b: DormantBlock) -> PackedRows:
         if b.rows is not None:
-            return b.rows, b.keys
+            return b.rows
         path = self.spill_dir / b.file
         try:
-            d = torch.load(path, weights_only=True)
-        except (OSError, RuntimeError, EOFError) as exc:
-            raise DatasetError(path, f"spilled dormant Gaussians unreadable ({exc})") from exc
-        return Rows.from_dict(d["rows"]), d["keys"]
+            return PackedRows.from_dict(torch.load(path, weights_only=True))
+        except (OSError, RuntimeError, EOFError, KeyError) as exc:
+            raise DatasetError(path, f"spilled dormant Gaussians unreadable ({exc!r})") from exc
 
     def _spill_past_budget(self) -> None:
+        """Spill the in-RAM blocks met longest ago until the rows in RAM fit the budget, except
+        those the latest keyframe met or made (see the module's docstring)."""
         excess = self.ram_bytes() - self.ram_budget_bytes
         if excess <= 0:
             return
-        for b in sorted((b for b in self.blocks if b.rows is not None), key=lambda b: b.last_met):
+        latest = self.activations if self.activations > 0 else None     # none before the first keyframe
+        for b in sorted((b for b in self.blocks if b.rows is not None and b.last_met != latest),
+                        key=lambda b: b.last_met):
             if excess <= 0:
                 break
             excess -= b.nbytes()
@@ -249,7 +253,7 @@ class DormantSet:
 
     def _spill(self, b: DormantBlock) -> None:
         self._write(b)
-        b.rows = b.keys = None
+        b.rows = None
 
     def _write(self, b: DormantBlock) -> None:
         """Give an in-RAM block its file (once; the rows stay in RAM)."""
@@ -258,7 +262,7 @@ class DormantSet:
         name = f"{self._token}-{self._files_written:07d}.pt"
         self._files_written += 1
         with atomic_writer(self.spill_dir / name) as f:
-            torch.save({"rows": b.rows.to_dict(), "keys": b.keys}, f)
+            torch.save(b.rows.to_dict(), f)
         b.file = name
 
     # ------------------------------------------------------------------------------------------
@@ -282,20 +286,20 @@ class DormantSet:
                 self._write(b)
                 d["file"] = b.file
             else:
-                d.update(rows=b.rows.to_dict(), keys=b.keys)
+                d["rows"] = b.rows.to_dict()
             out.append(d)
         return out
 
     def load_state_dict(self, blocks: list[dict], activations: int) -> None:
         self.blocks, self.activations = [], int(activations)
         for d in blocks:
-            rows = keys = None
+            rows = None
             if "file" in d:
                 if self.spill_dir is None or not (self.spill_dir / d["file"]).is_file():
                     where = self.spill_dir / d["file"] if self.spill_dir is not None else Path(d["file"])
                     raise DatasetError(where, "spilled dormant Gaussians the checkpoint names are missing; "
                                               "the run cannot be resumed")
             else:
-                rows, keys = Rows.from_dict(d["rows"]), d["keys"]
+                rows = PackedRows.from_dict(d["rows"])
             self.blocks.append(DormantBlock(int(d["n"]), d["lo"].numpy(), d["hi"].numpy(), float(d["max_scale_m"]),
-                                            rows, keys, d.get("file"), int(d["last_met"])))
+                                            rows, d.get("file"), int(d["last_met"])))

@@ -44,12 +44,13 @@ from kernels.voxel_hash import VoxelHashTable, pack_keys, voxel_indices, voxel_k
 
 from ..classes import NUM_CLASSES
 from .dormant import DormantSet
-from .rows import SIGMA_REACH, Rows
+from .rows import SIGMA_REACH, Rows, reach_m
 from .sh import num_rest
 
 if TYPE_CHECKING:
     from .views import VisibleSpace
 
+DORMANT_FORMAT = 2   # checkpoint form of the dormant blocks: 2 = rows.PackedRows (1: a tensor per field)
 FIELDS = ("means", "log_scales", "quats", "opacity_logits", "sh_dc", "sh_rest", "sem_logits")
 
 
@@ -246,17 +247,20 @@ class GaussianStore:
 
         def returns(block_rows: list[Rows], block_keys: list[torch.Tensor], met: list[set[str]]) -> list[torch.Tensor]:
             # one membership test and one visibility test over the rows of every block met
+            # (the rows are views into the blocks' packed matrices: joined first, so that the
+            # tests run on contiguous tensors, and only those of the blocks each region met)
             sizes = torch.tensor([len(k) for k in block_keys])
-            keys = torch.cat(block_keys)
-            back = torch.zeros(len(keys), dtype=torch.bool)
-            by_points = torch.repeat_interleave(torch.tensor(["points" in m for m in met]), sizes)
+            back = torch.zeros(int(sizes.sum()), dtype=torch.bool)
+            by_points = torch.tensor(["points" in m for m in met])
             if by_points.any():
-                back[by_points] = table.contains(keys[by_points])
-            by_view = torch.repeat_interleave(torch.tensor(["view" in m for m in met]), sizes)
+                keys = torch.cat([k for k, b in zip(block_keys, by_points) if b])
+                back[torch.repeat_interleave(by_points, sizes)] = table.contains(keys)
+            by_view = torch.tensor(["view" in m for m in met])
             if by_view.any():
-                means = torch.cat([r.fields["means"] for r in block_rows])[by_view]
-                reach = torch.cat([r.reach_m() for r in block_rows])[by_view]
-                back[by_view] |= visible.contains(means, reach).cpu()
+                seen = [r for r, b in zip(block_rows, by_view) if b]
+                means = torch.cat([r.fields["means"] for r in seen])
+                reach = reach_m(torch.cat([r.fields["log_scales"] for r in seen]))
+                back[torch.repeat_interleave(by_view, sizes)] |= visible.contains(means, reach).cpu()
             return list(torch.split(back, sizes.tolist()))
 
         returning, stats.blocks_tested = self.dormant.take_returning(regions, returns) if regions else ([], 0)
@@ -315,6 +319,7 @@ class GaussianStore:
             "active": self.active_rows().to("cpu").to_dict(),
             "steps": {n: self.optimizer.state[self.active[n]]["step"].clone() for n in self.trainable},
             "blocks": self.dormant.state_dict(), "activations": self.dormant.activations,
+            "dormant_format": DORMANT_FORMAT,
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -322,6 +327,9 @@ class GaussianStore:
                 self.sh_degree, self.num_classes, self.trainable):
             raise ValueError("checkpoint store layout (SH degree, classes, trainable fields) differs "
                              "from this configuration")
+        if state.get("dormant_format") != DORMANT_FORMAT:
+            raise ValueError("checkpoint's dormant Gaussians are in an older format (written before they were "
+                             "packed); remove the checkpoint to map again")
         self.set_active(Rows.from_dict(state["active"]))
         for n in self.trainable:
             self.optimizer.state[self.active[n]]["step"] = state["steps"][n].clone()

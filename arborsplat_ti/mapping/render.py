@@ -25,7 +25,7 @@ from ..classes import SKY, colorize
 from ..data.formats import atomic_write_bytes
 from ..geometry import invert
 from .gaussians import FIELDS, GaussianStore
-from .rows import SIGMA_REACH
+from .rows import SIGMA_REACH, reach_m
 from .sh import eval_colors
 
 PIXEL_MARGIN = 2.0  # px, covers the 2D dilation
@@ -47,8 +47,8 @@ def frustum_mask(means: torch.Tensor, log_scales: torch.Tensor, viewmat: torch.T
     """(N,) bool: the Gaussian may contribute to the image (see the module docstring)."""
     vm = viewmat.to(means)
     pc = means @ vm[:3, :3].T + vm[:3, 3]
-    reach = SIGMA_REACH * torch.exp(log_scales).max(dim=1).values
-    return (pc[:, 2] > near) & (pc[:, 2] <= far) & within_side_planes(pc, reach, K, width, height, PIXEL_MARGIN)
+    return (pc[:, 2] > near) & (pc[:, 2] <= far) & within_side_planes(pc, reach_m(log_scales), K, width, height,
+                                                                    PIXEL_MARGIN)
 
 
 def within_side_planes(pc: torch.Tensor, reach_m: torch.Tensor, K: torch.Tensor, width: int, height: int,

@@ -88,21 +88,22 @@ class VisibleSpace:
         keyframe (on the means' device)."""
         vm = self.viewmat.to(means)
         pc = means @ vm[:3, :3].T + vm[:3, 3]
-        x, y, z = pc.unbind(1)
         h, w = self.surface_m.shape
         fx, fy, cx, cy = float(self.K[0, 0]), float(self.K[1, 1]), float(self.K[0, 2]), float(self.K[1, 2])
         reach = reach_m.to(means)
+        z = pc[:, 2]
         ok = (z > self.near_m) & (z <= self.far_m) & within_side_planes(pc, reach, self.K, w, h, 0.0)
-        zs = torch.where(ok, z, torch.ones_like(z))
-        u_f, v_f = x / zs * fx + cx, y / zs * fy + cy
+        seen = torch.zeros_like(ok)
+        at = torch.nonzero(ok).squeeze(1)                # the depth test only where the frustum's passed
+        (x, y, z), reach = pc[at].unbind(1), reach[at]
+        u_f, v_f = x / z * fx + cx, y / z * fy + cy
         u, v = torch.floor(u_f).clamp(0, w - 1), torch.floor(v_f).clamp(0, h - 1)   # the nearest image pixel
         outside_px = torch.maximum((u_f - u - 0.5).abs(), (v_f - v - 0.5).abs()) - 0.5
-        radius_px = reach * fx / zs - torch.clamp_min(outside_px, 0.0)
+        radius_px = reach * fx / z - torch.clamp_min(outside_px, 0.0)
         level = torch.where(radius_px >= 1, torch.floor(torch.log2(radius_px.clamp_min(1.0))) + 1, torch.zeros_like(z))
         level = level.clamp(max=len(self.limit_levels) - 1)
-        limit = torch.full_like(z, -torch.inf)
-        limit[ok] = self.limit_levels.to(means.device)[level[ok].long(), v[ok].long(), u[ok].long()]
-        return ok & (z <= limit)
+        seen[at] = z <= self.limit_levels.to(means.device)[level.long(), v.long(), u.long()]
+        return seen
 
     def box_test(self) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
         """seen(lo_m, hi_m) for (B, 3) world boxes [lo_m, hi_m] [m]: (B,) bool, False only where
