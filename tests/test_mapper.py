@@ -136,6 +136,7 @@ def test_a_spilled_block_keyframes_meet_is_read_once_and_stays_in_ram_while_they
         assert back == [] and tested == 1
     assert len(reads) == 1 and dormant.blocks[0].rows is not None
     assert torch.equal(dormant.blocks[0].rows.unpack().ids, rows.ids)
+    assert dormant.ram_bytes_peak == dormant.blocks[0].nbytes() == 500 * 256   # 3 x 20 floats, id, key
     dormant.take_returning([], lambda r, k, met: None)                # one that does not meet it: dropped, file kept
     assert dormant.blocks[0].rows is None and dormant.blocks[0].file == block.file
 

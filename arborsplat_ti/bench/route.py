@@ -142,9 +142,11 @@ def _keyframe_times(train_views: dict) -> dict:
 
 
 def _dormant(summary: dict) -> dict:
-    """Bytes per dormant Gaussian in RAM (the in-RAM rows over all dormant ones) and on disk."""
+    """Bytes per dormant Gaussian in RAM (the in-RAM rows at the end and at their peak along the
+    route, a keyframe's working set included, over all dormant ones at the end) and on disk."""
     n = summary["gaussians"]
     return {**summary, "ram_bytes_per_dormant": summary["ram_bytes"] / n if n else None,
+            "peak_ram_bytes_per_dormant": summary["ram_bytes_peak"] / n if n else None,
             "disk_bytes_per_dormant": summary["disk_bytes"] / n if n else None}
 
 

@@ -86,6 +86,7 @@ class DormantSet:
         self.activations = 0
         self._token = secrets.token_hex(4)
         self._files_written = 0
+        self.ram_bytes_peak = 0      # the most in-RAM rows held at once in this process (working sets included)
 
     def __len__(self) -> int:
         return sum(b.n for b in self.blocks)
@@ -100,7 +101,7 @@ class DormantSet:
         """Where the dormant Gaussians are (run.json `dormant`)."""
         n_ram = sum(b.n for b in self.blocks if b.rows is not None)
         return {"blocks": len(self.blocks), "gaussians": len(self), "in_ram": n_ram, "ram_bytes": self.ram_bytes(),
-                "on_disk_only": len(self) - n_ram, "disk_bytes": self.disk_bytes(),
+                "ram_bytes_peak": self.ram_bytes_peak, "on_disk_only": len(self) - n_ram, "disk_bytes": self.disk_bytes(),
                 "ram_budget_bytes": None if self.ram_budget_bytes == float("inf") else self.ram_budget_bytes}
 
     # ------------------------------------------------------------------------------------------
@@ -240,7 +241,9 @@ class DormantSet:
     def _spill_past_budget(self) -> None:
         """Spill the in-RAM blocks met longest ago until the rows in RAM fit the budget, except
         those the latest keyframe met or made (see the module's docstring)."""
-        excess = self.ram_bytes() - self.ram_budget_bytes
+        ram = self.ram_bytes()
+        self.ram_bytes_peak = max(self.ram_bytes_peak, ram)     # before spilling: what was held at once
+        excess = ram - self.ram_budget_bytes
         if excess <= 0:
             return
         latest = self.activations if self.activations > 0 else None     # none before the first keyframe
