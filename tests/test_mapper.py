@@ -4,6 +4,7 @@ The learning and run tests use a small generated pear-harvesting sequence (40 fr
 160x100 images, ground-truth poses), rendered and supervised at 160x100 to keep the suite fast on
 two busy cores.
 """
+import argparse
 import dataclasses
 import io
 import json
@@ -15,6 +16,7 @@ import numpy as np
 import pytest
 import torch
 
+from arborsplat_ti.bench import activation as activation_bench
 from arborsplat_ti.classes import GROUND
 from arborsplat_ti.data.reader import open_sequence
 from arborsplat_ti.evaluation.semantic import ConfusionMatrix
@@ -745,6 +747,14 @@ def test_a_run_on_ground_truth_poses_writes_the_map_and_resume_equals_uninterrup
     assert a["n_keyframes_train"] == 3 and a["psnr_train_db"] == c["psnr_train_db"]
     assert a["psnr_val_db"] is not None and a["psnr_val_db"] == c["psnr_val_db"]   # held-out renders read the files
     assert a["miou_tv"] is None and a["cloud_struct_miou_fused"] is None     # Ours-NS: no labels, no fusion
+    # the activation benchmark replays the last keyframes on the spilled run's checkpoint, reading
+    # its blocks from a copy of its spill folder (the run's folder stays as it is)
+    spill_files = sorted(p.name for p in (tmp_path / "c" / "dormant").iterdir())
+    replay = activation_bench.run(argparse.Namespace(run=tmp_path / "c", keyframes=3))
+    assert replay["keyframes"] == 3 and replay["n_gaussians"] == c["n_gaussians"]
+    assert replay["first_activation_io"]["files_read"] > 0 and replay["reactivated_median"] > 0
+    assert replay["ram_bytes_peak"] > 0
+    assert sorted(p.name for p in (tmp_path / "c" / "dormant").iterdir()) == spill_files
     # the full configuration writes every metric tools/map.py promises, and the labels
     full = MapperConfig(**{**TEST_CFG, "steps_per_keyframe": 3})
     m = _run(sequence, tmp_path / "f", full, max_keyframes=2)

@@ -17,8 +17,9 @@ frame as it renders it, so a long sequence never sits in memory. Reports, as JSO
   the mapper's activation and optimisation seconds, active Gaussians, composited pairs (forward
   + backward, millions) and optimisation nanoseconds per pair;
 - Gaussians in all and at most active, and where the dormant ones ended (run.json `dormant`): in
-  RAM or only in RUN/dormant/, with bytes per dormant Gaussian in RAM (the in-RAM rows' tensors)
-  and on disk (the block files; every block has one).
+  RAM or only in RUN/dormant/, with bytes per dormant Gaussian in RAM (the in-RAM rows' tensors
+  at the end and at their peak, a keyframe's working set included) and on disk (the block files;
+  every block has one).
 On the CPU backend the device is the host, so device memory is the process's.
 """
 from __future__ import annotations

@@ -87,6 +87,7 @@ class DormantSet:
         self._token = secrets.token_hex(4)
         self._files_written = 0
         self.ram_bytes_peak = 0      # the most in-RAM rows held at once in this process (working sets included)
+        self.io = {"files_read": 0, "bytes_read": 0, "files_written": 0, "bytes_written": 0}   # in this process
 
     def __len__(self) -> int:
         return sum(b.n for b in self.blocks)
@@ -101,7 +102,7 @@ class DormantSet:
         """Where the dormant Gaussians are (run.json `dormant`)."""
         n_ram = sum(b.n for b in self.blocks if b.rows is not None)
         return {"blocks": len(self.blocks), "gaussians": len(self), "in_ram": n_ram, "ram_bytes": self.ram_bytes(),
-                "ram_bytes_peak": self.ram_bytes_peak, "on_disk_only": len(self) - n_ram, "disk_bytes": self.disk_bytes(),
+                "ram_bytes_peak": self.ram_bytes_peak, "io": dict(self.io), "on_disk_only": len(self) - n_ram, "disk_bytes": self.disk_bytes(),
                 "ram_budget_bytes": None if self.ram_budget_bytes == float("inf") else self.ram_budget_bytes}
 
     # ------------------------------------------------------------------------------------------
@@ -234,9 +235,12 @@ class DormantSet:
             return b.rows
         path = self.spill_dir / b.file
         try:
-            return PackedRows.from_dict(torch.load(path, weights_only=True))
+            rows = PackedRows.from_dict(torch.load(path, weights_only=True))
         except (OSError, RuntimeError, EOFError, KeyError) as exc:
             raise DatasetError(path, f"spilled dormant Gaussians unreadable ({exc!r})") from exc
+        self.io["files_read"] += 1
+        self.io["bytes_read"] += rows.nbytes()
+        return rows
 
     def _spill_past_budget(self) -> None:
         """Spill the in-RAM blocks met longest ago until the rows in RAM fit the budget, except
@@ -267,6 +271,8 @@ class DormantSet:
         with atomic_writer(self.spill_dir / name) as f:
             torch.save(b.rows.to_dict(), f)
         b.file = name
+        self.io["files_written"] += 1
+        self.io["bytes_written"] += b.rows.nbytes()
 
     # ------------------------------------------------------------------------------------------
     def commit(self) -> None:
