@@ -3,20 +3,21 @@ spilled to files beyond it, so a long route's map does not grow the process.
 
 A block is the dormant Gaussians (rows, Adam moments, ids) whose means lie in one `BLOCK_M` x
 `BLOCK_M` ground-plane cell of the voxel grid, with the 0.1 m voxel keys of their means, packed
-in two matrices (`rows.PackedRows`), the voxel-index box of the means and the largest scale [m]. The box and the
-scale stay in RAM for every block (about 100 B a block); the rows of a spilled block live in
-SPILL_DIR/<token>-<n>.pt (torch.save, tensors only) and are read back only when a keyframe or a
-rendered view meets its box. Blocks are cells, not whole deactivations, because a deactivation
-spans a keyframe's view (20 m), so a block of one met every later keyframe in the neighbouring
-alleys and was tested row by row at each (a 250 m serpentine's keyframes grew from 2.2 to 6 s);
-a keyframe's `Region`s (the cells its points touch, its frustum and depth) now pass only the
-blocks that can hold what it takes back. Past `ram_budget_bytes` of in-RAM rows, the blocks a keyframe
-met longest ago are spilled first, so the region around the robot stays in RAM: a spilled block a
-keyframe meets is read back into RAM once and stays there while it is among the recently met.
-The blocks the latest keyframe met or made are never spilled, so the budget may be exceeded by
-that keyframe's working set (what its view meets, bounded by the view, not the route): where
-the budget was smaller than the working set, the blocks met longest ago were the very ones the
-next keyframe met again, and a 500 m route read back and rewrote 150-370 MB a keyframe.
+in two matrices (`rows.PackedRows`), the voxel-index box of the means and the largest scale [m].
+The box and the scale stay in RAM for every block (about 100 B a block); the rows of a spilled
+block live in SPILL_DIR/<token>-<n>.pt (torch.save, tensors only) and are read back only when a
+keyframe or a rendered view meets its box. Blocks are cells, not whole deactivations, because a
+deactivation spans a keyframe's view (20 m), so a block of one met every later keyframe in the
+neighbouring alleys and was tested row by row at each (a 250 m serpentine's keyframes grew from
+2.2 to 6 s); a keyframe's `Region`s (the cells its points touch, its frustum and depth) now pass
+only the blocks that can hold what it takes back. Past `ram_budget_bytes` of in-RAM rows, the
+blocks a keyframe met longest ago are spilled first, so the region around the robot stays in
+RAM: a spilled block a keyframe meets is read back into RAM once and stays there while it is
+among the recently met. The blocks the latest keyframe met or made are never spilled, so the
+budget may be exceeded by that keyframe's working set (what its view meets, bounded by the
+view, not the route): where the budget was smaller than the working set, the blocks met longest
+ago were the very ones the next keyframe met again, and a 500 m route read back and rewrote
+150-370 MB a keyframe.
 
 Files are immutable, and with a spill folder every block gets one, once: a checkpoint writes the
 files of blocks that have none yet and then names files only (so a checkpoint costs the active
@@ -85,7 +86,6 @@ class DormantSet:
         self.blocks: list[DormantBlock] = []
         self.activations = 0
         self._token = secrets.token_hex(4)
-        self._files_written = 0
         self.ram_bytes_peak = 0      # the most in-RAM rows held at once in this process (working sets included)
         self.io = {"files_read": 0, "bytes_read": 0, "files_written": 0, "bytes_written": 0}   # in this process
 
@@ -102,7 +102,8 @@ class DormantSet:
         """Where the dormant Gaussians are (run.json `dormant`)."""
         n_ram = sum(b.n for b in self.blocks if b.rows is not None)
         return {"blocks": len(self.blocks), "gaussians": len(self), "in_ram": n_ram, "ram_bytes": self.ram_bytes(),
-                "ram_bytes_peak": self.ram_bytes_peak, "io": dict(self.io), "on_disk_only": len(self) - n_ram, "disk_bytes": self.disk_bytes(),
+                "ram_bytes_peak": self.ram_bytes_peak, "io": dict(self.io), "on_disk_only": len(self) - n_ram,
+                "disk_bytes": self.disk_bytes(),
                 "ram_budget_bytes": None if self.ram_budget_bytes == float("inf") else self.ram_budget_bytes}
 
     # ------------------------------------------------------------------------------------------
@@ -266,8 +267,7 @@ class DormantSet:
         """Give an in-RAM block its file (once; the rows stay in RAM)."""
         if b.file is not None:
             return
-        name = f"{self._token}-{self._files_written:07d}.pt"
-        self._files_written += 1
+        name = f"{self._token}-{self.io['files_written']:07d}.pt"
         with atomic_writer(self.spill_dir / name) as f:
             torch.save(b.rows.to_dict(), f)
         b.file = name
